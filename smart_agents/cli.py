@@ -4,6 +4,7 @@ Each subcommand is a small ``add_<name>(subparsers)`` function that declares its
 sets ``func``; :data:`COMMANDS` lists them, and :func:`main` dispatches.
 
     smart-agents collect TASK --kind {random,learner,expert} --steps N --out DIR [--seed S]
+    smart-agents expert train TASK... [--steps N] [--seed S]
     smart-agents datasets info PATH [--json]
     smart-agents datasets render PATH [--image-size N] [--preset P] [--out DIR]
     smart-agents datasets export-minari PATH DATASET_ID
@@ -293,6 +294,65 @@ def add_datasets(subparsers) -> None:
     imp.set_defaults(func=cmd_datasets_import)
 
 
+# ----------------------------------------------------------------------------- experts
+
+
+def cmd_expert_train(args) -> int:
+    from smart_agents.data.behavior import LearnerConfig
+    from smart_agents.data.experts import train_expert
+
+    tasks = args.tasks
+    for task in tasks:
+        out = train_expert(
+            task,
+            steps=args.steps,
+            seed=args.seed,
+            out=args.out if len(tasks) == 1 else None,
+            replay_dir=args.replay_dir if len(tasks) == 1 else None,
+            learner=LearnerConfig(),
+            progress=not args.quiet,
+        )
+        config = json.loads((out / "expert.json").read_text())
+        ev = config["evaluation"]
+        print(
+            f"expert {config['task']}: return {ev['return_mean']:.1f} ± {ev['return_std']:.1f} "
+            f"over {ev['episodes']} episodes (catalog expert score {config['catalog_expert_score']}) -> {out}"
+        )
+    return 0
+
+
+def cmd_expert_evaluate(args) -> int:
+    from smart_agents.data.experts import evaluate_expert
+
+    ev = evaluate_expert(args.path, episodes=args.episodes)
+    print(json.dumps(ev.to_dict()))
+    return 0
+
+
+def add_expert(subparsers) -> None:
+    p = subparsers.add_parser("expert", help="train and score the state-based SAC experts")
+    sub = p.add_subparsers(dest="expert_command", required=True)
+    train = sub.add_parser(
+        "train",
+        help="train SAC experts into zoo/experts/TASK (resumable; finished ones are skipped)",
+    )
+    train.add_argument("tasks", nargs="+", help="catalog task names")
+    train.add_argument(
+        "--steps", type=int, default=None, help="agent steps (default: per task, about 1 CPU hour)"
+    )
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--out", default=None, help="expert folder (one task only)")
+    train.add_argument(
+        "--replay-dir", default=None, help="the learner's replay (default data/learners/TASK)"
+    )
+    train.add_argument("--quiet", action="store_true")
+    train.set_defaults(func=cmd_expert_train)
+    ev = sub.add_parser("evaluate", help="score a saved expert on fresh episodes")
+    ev.add_argument("path")
+    ev.add_argument("--episodes", type=int, default=10)
+    ev.set_defaults(func=cmd_expert_evaluate)
+
+
 # ----------------------------------------------------------------------------- entry point
 
 
@@ -323,6 +383,7 @@ def add_baseline(subparsers) -> None:
 COMMANDS: list[Callable] = [
     add_collect,
     add_datasets,
+    add_expert,
     add_pretrain,
     add_finetune,
     add_evaluate,
