@@ -7,6 +7,7 @@ sets ``func``; :data:`COMMANDS` lists them, and :func:`main` dispatches.
     smart-agents expert train TASK... [--steps N] [--seed S]
     smart-agents datasets info PATH [--json]
     smart-agents datasets render PATH [--image-size N] [--preset P] [--out DIR]
+    smart-agents datasets derive REPLAY OUT --select exploratory --steps N
     smart-agents datasets export-minari PATH DATASET_ID
     smart-agents datasets import-minari DATASET_ID OUT
     smart-agents pretrain DATASET... --out DIR [--preset paper|small] [--resume]
@@ -250,6 +251,24 @@ def cmd_datasets_render(args) -> int:
     return 0
 
 
+def cmd_datasets_derive(args) -> int:
+    from smart_agents.data.collect import derive_dataset
+    from smart_agents.data.render import render_dataset
+
+    out = derive_dataset(
+        args.source,
+        args.out,
+        args.select,
+        fraction=args.fraction,
+        seed=args.seed,
+        steps=args.steps,
+    )
+    if not args.no_render:
+        render_dataset(out, preset=args.preset, workers=args.workers, progress=not args.quiet)
+    print(f"derived {out}")
+    return 0
+
+
 def cmd_datasets_export(args) -> int:
     from smart_agents.data.minari_io import export_minari
 
@@ -284,6 +303,25 @@ def add_datasets(subparsers) -> None:
     render.add_argument("--out", default=None, help="re-render into a new dataset directory")
     render.add_argument("--quiet", action="store_true")
     render.set_defaults(func=cmd_datasets_render)
+    derive = sub.add_parser(
+        "derive",
+        help="a learner replay's first steps (exploratory), a random or its best fraction",
+        description="Write a subset of a learner's recorded replay (collect --select "
+        "sampled-replay/expert keeps it in OUT/replay) as a new dataset, then render it.",
+    )
+    derive.add_argument("source", help="a learner replay dataset")
+    derive.add_argument("out")
+    derive.add_argument(
+        "--select", choices=("exploratory", "sampled-replay", "expert"), required=True
+    )
+    derive.add_argument("--steps", type=int, default=None, help="exploratory: steps per learner")
+    derive.add_argument("--fraction", type=float, default=0.1)
+    derive.add_argument("--seed", type=int, default=0, help="sampled-replay: selection seed")
+    derive.add_argument("--no-render", action="store_true")
+    derive.add_argument("--preset", choices=("fast", "standard"), default="fast")
+    derive.add_argument("--workers", type=int, default=None)
+    derive.add_argument("--quiet", action="store_true")
+    derive.set_defaults(func=cmd_datasets_derive)
     exp = sub.add_parser("export-minari", help="export a dataset to Minari (lossless frames)")
     exp.add_argument("path")
     exp.add_argument("dataset_id")

@@ -197,11 +197,34 @@ class ObservationTokenizer(nn.Module):
         self.proj = nn.Linear(channels * side * side, cfg.d_model)
 
     def forward(self, frames: Tensor) -> Tensor:
-        """frames uint8 (..., C, H, W) -> (..., d)."""
+        """uint8 frames (..., C, H, W), or frames already through :func:`prepare_frames`
+        (N, C, H, W) -> (..., d)."""
         lead = frames.shape[:-3]
-        x = frames.reshape(-1, *frames.shape[-3:]).float() / 255.0
-        x = self.convs(x).flatten(1)
-        return torch.tanh(self.proj(x)).reshape(*lead, -1)
+        x = prepare_frames(frames) if frames.dtype == torch.uint8 else frames
+        first = self.convs[0]
+        # The /255 of the pixels is folded into the first kernel (see prepare_frames).
+        h = F.conv2d(x, first.weight.to(x.dtype) * (1.0 / 255.0), first.bias, first.stride)
+        h = self.convs[2:](self.convs[1](h)).flatten(1)
+        return torch.tanh(self.proj(h)).reshape(*lead, -1)
+
+
+def prepare_frames(frames: Tensor) -> Tensor:
+    """uint8 frames (..., C, H, W) -> (N, C, H, W) raw pixel values in the compute dtype,
+    channels-last: what the frame encoder consumes.
+
+    0..255 is exact in bf16, so no fp32 copy of the batch is made (the encoder folds the /255
+    into its first kernel), and oneDNN's convolutions want channels-last. Done once per batch:
+    the online and momentum encoders share it.
+    """
+    x = frames.reshape(-1, *frames.shape[-3:])
+    return x.to(dtype=compute_dtype(x.device), memory_format=torch.channels_last)
+
+
+def compute_dtype(device: torch.device) -> torch.dtype:
+    """The dtype activations are computed in: autocast's where it is on, else fp32."""
+    if torch.is_autocast_enabled(device.type):
+        return torch.get_autocast_dtype(device.type)
+    return torch.float32
 
 
 class ActionTokenizer(nn.Module):
@@ -219,6 +242,43 @@ class ActionTokenizer(nn.Module):
 # Transformer blocks (pre-LayerNorm GPT)
 
 
+def attention_bias(mask: Tensor, dtype: torch.dtype) -> Tensor:
+    """A bool (T, T) mask (True = may attend) as the additive bias softmax takes: 0 or -inf."""
+    return torch.zeros(mask.shape, dtype=dtype, device=mask.device).masked_fill(
+        ~mask, float("-inf")
+    )
+
+
+# Fast dropout keeps an element when a uniform 15-bit integer clears this many of 2**15 values.
+_DROPOUT_BITS = 15
+
+
+def dropout(x: Tensor, p: float, training: bool) -> Tensor:
+    """Inverted dropout. On CPU the keep mask comes from 15-bit integers, four per 64-bit draw.
+
+    torch's CPU dropout draws one random number per element, which at this model's size costs
+    as much as the layer it regularises. The 15-bit mask drops with probability
+    round(p * 2**15) / 2**15 (0.100006 for p = 0.1); CUDA keeps torch's own dropout.
+    """
+    if not training or p == 0.0:
+        return x
+    if x.device.type != "cpu":
+        return F.dropout(x, p, training=True)
+    n = x.numel()
+    draws = torch.empty((n + 3) // 4, dtype=torch.int64, device=x.device).random_()
+    bits = draws.view(torch.int16)[:n].view(x.shape) & ((1 << _DROPOUT_BITS) - 1)
+    threshold = round(p * (1 << _DROPOUT_BITS))
+    keep_p = 1.0 - threshold / (1 << _DROPOUT_BITS)
+    return x * (bits >= threshold).to(x.dtype) * (1.0 / keep_p)
+
+
+class Dropout(nn.Dropout):
+    """``nn.Dropout`` through :func:`dropout` (same parameters, state and ``train()``)."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        return dropout(x, self.p, self.training)
+
+
 class SelfAttention(nn.Module):
     def __init__(self, cfg: ControlTransformerConfig):
         super().__init__()
@@ -226,15 +286,25 @@ class SelfAttention(nn.Module):
         self.dropout = cfg.dropout
         self.qkv = nn.Linear(cfg.d_model, 3 * cfg.d_model)
         self.proj = nn.Linear(cfg.d_model, cfg.d_model)
-        self.resid_drop = nn.Dropout(cfg.dropout)
+        self.resid_drop = Dropout(cfg.dropout)
 
-    def forward(self, x: Tensor, attn_mask: Tensor) -> Tensor:
+    def forward(self, x: Tensor, attn_bias: Tensor) -> Tensor:
+        """``attn_bias`` (T, T): 0 where the query may attend to the key, -inf elsewhere (or the
+        bool mask it comes from, True = may attend)."""
         B, T, C = x.shape
         q, k, v = self.qkv(x).split(C, dim=2)
         q, k, v = (t.view(B, T, self.n_head, C // self.n_head).transpose(1, 2) for t in (q, k, v))
-        y = F.scaled_dot_product_attention(
-            q, k, v, attn_mask=attn_mask, dropout_p=self.dropout if self.training else 0.0
-        )
+        if attn_bias.dtype == torch.bool:
+            attn_bias = attention_bias(attn_bias, q.dtype)
+        attn_bias = attn_bias.to(q.dtype)
+        if x.device.type == "cpu":
+            # At 60 tokens the explicit product is ~3x faster on CPU than SDPA's kernels.
+            att = (q @ k.transpose(-2, -1)) * (1.0 / math.sqrt(k.shape[-1])) + attn_bias
+            y = dropout(att.softmax(dim=-1), self.dropout, self.training) @ v
+        else:
+            y = F.scaled_dot_product_attention(
+                q, k, v, attn_mask=attn_bias, dropout_p=self.dropout if self.training else 0.0
+            )
         y = y.transpose(1, 2).reshape(B, T, C)
         return self.resid_drop(self.proj(y))
 
@@ -244,7 +314,7 @@ class MLP(nn.Module):
         super().__init__()
         self.fc = nn.Linear(cfg.d_model, 4 * cfg.d_model)
         self.proj = nn.Linear(4 * cfg.d_model, cfg.d_model)
-        self.drop = nn.Dropout(cfg.dropout)
+        self.drop = Dropout(cfg.dropout)
 
     def forward(self, x: Tensor) -> Tensor:
         return self.drop(self.proj(F.gelu(self.fc(x))))
@@ -258,8 +328,8 @@ class Block(nn.Module):
         self.ln2 = nn.LayerNorm(cfg.d_model)
         self.mlp = MLP(cfg)
 
-    def forward(self, x: Tensor, attn_mask: Tensor) -> Tensor:
-        x = x + self.attn(self.ln1(x), attn_mask)
+    def forward(self, x: Tensor, attn_bias: Tensor) -> Tensor:
+        x = x + self.attn(self.ln1(x), attn_bias)
         return x + self.mlp(self.ln2(x))
 
 
@@ -285,7 +355,7 @@ class ControlTransformer(nn.Module):
         self.action_tokenizer = ActionTokenizer(A, d)
         self.pos_emb = nn.Embedding(2 * cfg.context_len, d)
         self.time_emb = nn.Embedding(cfg.max_timestep + 1, d)
-        self.drop = nn.Dropout(cfg.dropout)
+        self.drop = Dropout(cfg.dropout)
         self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layer))
         self.ln_f = nn.LayerNorm(d)
 
@@ -318,6 +388,12 @@ class ControlTransformer(nn.Module):
 
     def encode_observations(self, obs: Tensor) -> Tensor:
         """uint8 frames (B, L, C, H, W) -> (B, L, d). Run once per batch; passes share it."""
+        B, L = obs.shape[:2]
+        return self.obs_tokenizer(self.prepare_observations(obs)).view(B, L, -1)
+
+    def prepare_observations(self, obs: Tensor) -> Tensor:
+        """Check uint8 frames (B, L, C, H, W) and convert them for the frame encoder(s), once
+        (:func:`prepare_frames`): -> (B * L, C, H, W)."""
         c = self.config
         expected = (c.in_channels, c.image_size, c.image_size)
         if obs.dtype != torch.uint8:
@@ -327,7 +403,7 @@ class ControlTransformer(nn.Module):
                 f"obs must have shape (B, L, {', '.join(map(str, expected))}), got {tuple(obs.shape)}"
             )
         self._check_length(obs.shape[1])
-        return self.obs_tokenizer(obs)
+        return prepare_frames(obs)
 
     def encode_actions(self, actions: Tensor) -> Tensor:
         """Float actions (B, L, A) -> (B, L, d)."""
@@ -355,8 +431,8 @@ class ControlTransformer(nn.Module):
             raise ValueError(
                 f"timestep must be an int tensor of shape ({B},), got {timestep.dtype} {tuple(timestep.shape)}"
             )
-        if timestep.numel() and (timestep.min() < 0 or timestep.max() > self.config.max_timestep):
-            raise ValueError(f"timestep must lie in [0, {self.config.max_timestep}] (max_timestep)")
+        # The range [0, max_timestep] is checked where data enters (the trainer, the policy):
+        # a check here would wait on the device at every forward.
         tokens = torch.stack([obs_emb, act_emb], dim=2).reshape(B, 2 * L, d)
         slots = torch.arange(2 * L, device=tokens.device)
         return tokens + self.pos_emb(slots)[None] + self.time_emb(timestep)[:, None]
@@ -380,9 +456,12 @@ class ControlTransformer(nn.Module):
             raise ValueError(
                 f"attn_mask must be a bool ({T}, {T}) tensor, got {attn_mask.dtype} {tuple(attn_mask.shape)}"
             )
-        x = self.drop(tokens)
+        # Under autocast the residual stream runs in its dtype: otherwise every LayerNorm hands
+        # fp32 to a Linear that casts it back to bf16.
+        x = self.drop(tokens.to(compute_dtype(tokens.device)))
+        bias = attention_bias(attn_mask, x.dtype)
         for block in self.blocks:
-            x = block(x, attn_mask)
+            x = block(x, bias)
         return self.ln_f(x)
 
     # -- policy --------------------------------------------------------------------------

@@ -295,7 +295,8 @@ def compute_losses(
             'reward_based needs ControlTransformerConfig(reward_head=True, policy_head="rtg")'
         )
 
-    obs_emb = model.encode_observations(obs)
+    frames = model.prepare_observations(obs)  # converted once: both encoders read it
+    obs_emb = model.obs_tokenizer(frames).view(B, L, -1)
     act_emb = model.encode_actions(actions)
     tokens = model.embed_tokens(obs_emb, act_emb, timestep)
     losses: dict[str, Tensor] = {}
@@ -303,7 +304,7 @@ def compute_losses(
     target = None
     if cfg.forward or cfg.masked_state_prediction:
         with torch.no_grad():
-            target = target_encoder(obs)
+            target = target_encoder(frames).view(B, L, -1)
 
     if cfg.forward or cfg.reward_based:
         hidden = model.transformer(tokens, causal_mask(L, dev))

@@ -42,6 +42,7 @@ from torch.optim.lr_scheduler import CosineAnnealingLR, LinearLR, SequentialLR
 from torch.utils.data import DataLoader, Subset
 from tqdm.auto import tqdm
 
+from smart_agents.allocator import reuse_freed_memory
 from smart_agents.checkpoint import CheckpointMeta, save_checkpoint
 from smart_agents.data.sampler import WindowDataset, collate
 from smart_agents.model import ControlTransformer, dataclass_from_dict
@@ -75,6 +76,9 @@ class TrainConfig:
     log_every: int = 10
     checkpoint_every: int = 100  # steps between resume checkpoints
     momentum_tau: float = 0.005
+    # Keep freed memory for reuse instead of returning it to the OS (see smart_agents.allocator):
+    # large per-step tensors then stop page-faulting in afresh every step.
+    reuse_memory: bool = True
 
     def __post_init__(self) -> None:
         if self.precision not in PRECISIONS:
@@ -134,6 +138,15 @@ def make_schedule(
         ],
         milestones=[warmup],
     )
+
+
+def fused_adamw_kwargs(device: torch.device) -> dict[str, bool]:
+    """AdamW's fused kernel where this torch has it for ``device`` (CUDA; CPU from torch 2.4),
+    else its foreach implementation: one pass over all parameters instead of one per tensor."""
+    torch_version = tuple(int(v) for v in torch.__version__.split("+")[0].split(".")[:2])
+    if device.type == "cuda" or (device.type == "cpu" and torch_version >= (2, 4)):
+        return {"fused": True}
+    return {"foreach": True}
 
 
 # -- distributed ---------------------------------------------------------------------------
@@ -230,6 +243,14 @@ class Trainer:
                 f"dataset is sharded for rank {dataset.rank}/{dataset.world_size} but this process is "
                 f"rank {self.rank}/{self.world_size}"
             )
+        if dataset.max_start_step > model.config.max_timestep:
+            # Checked once here, where data enters, not at every forward (a host sync on CUDA).
+            raise ValueError(
+                f"the dataset's windows start at up to step {dataset.max_start_step} but the model's "
+                f"start-step table stops at max_timestep={model.config.max_timestep}"
+            )
+        if cfg.reuse_memory and self.device.type == "cpu":
+            reuse_freed_memory()
         self.local_batch = cfg.batch_size // self.world_size
         self.autocast_dtype = autocast_dtype(cfg.precision, self.device)
         self.out = Path(cfg.out_dir)
@@ -260,7 +281,7 @@ class Trainer:
             param_groups(self.model, cfg.weight_decay),
             lr=cfg.lr,
             betas=(cfg.beta1, cfg.beta2),
-            fused=self.device.type == "cuda",
+            **fused_adamw_kwargs(self.device),
         )
         self.schedule = make_schedule(self.optimizer, cfg, self.total_steps)
         module = _LossModule(self.model, objective)

@@ -151,6 +151,21 @@ def test_learner_resume_replays_deterministically(tmp_path):
     assert_same_episodes(open_dataset(cut), ds)
 
 
+def test_exploratory_from_a_longer_learner_equals_a_shorter_learner(tmp_path):
+    """A replay's first N steps are what a learner of the same seed stopped at N records, so a
+    pretraining task's Exploratory data can be cut from its expert learner's replay."""
+    learner = LearnerConfig(learning_starts=100, net_arch=[16], batch_size=16)
+    common = dict(kind="learner", seeds=1, learner=learner, render=False, chunk_episodes=1)
+    long_run = collect(CollectConfig(TASK, steps=750, **common), tmp_path / "long", progress=False)
+    short = collect(CollectConfig(TASK, steps=500, **common), tmp_path / "short", progress=False)
+    cut = derive_dataset(long_run, tmp_path / "cut", "exploratory", steps=500)
+    assert_same_episodes(open_dataset(cut), open_dataset(short))
+    settings = open_dataset(cut).meta["behavior"]["settings"]
+    assert settings["select"] == "exploratory" and settings["steps"] == 500
+    with pytest.raises(ValueError, match="steps"):
+        derive_dataset(long_run, tmp_path / "bad", "exploratory")
+
+
 def test_select_episodes():
     returns = np.array([5.0, 1.0, 9.0, 3.0, 7.0, 2.0, 8.0, 0.0, 4.0, 6.0])
     np.testing.assert_array_equal(select_episodes(returns, "expert", 0.3, 0), [2, 4, 6])
@@ -231,3 +246,27 @@ def test_datasets_info_json(tmp_path, capsys):
     assert summary["render"]["image_size"] == 16 and summary["complete"]
     assert main(["datasets", "info", str(path)]) == 0
     assert "episodes   2" in capsys.readouterr().out
+
+
+def test_train_expert_scores_cards_and_skips_when_done(tmp_path):
+    from smart_agents.data.experts import evaluate_expert, train_expert
+
+    learner = LearnerConfig(learning_starts=100, net_arch=[16], batch_size=16)
+    out, replay = tmp_path / "expert", tmp_path / "replay"
+    kwargs = dict(steps=500, out=out, replay_dir=replay, learner=learner, progress=False)
+    train_expert("cartpole-balance", **kwargs)
+    config = json.loads((out / "expert.json").read_text())
+    ev = config["evaluation"]
+    assert ev["episodes"] == len(ev["returns"]) == 10
+    assert config["trained"]["steps"] == 500 and config["catalog_expert_score"] == 1000
+    # The score is the saved actor's own, on the same seeded episodes.
+    again = evaluate_expert(out)
+    assert again.returns == pytest.approx(ev["returns"], abs=0.01)
+    card = (out / "README.md").read_text()
+    assert "smart-agents expert train cartpole-balance --steps 500" in card
+    # The learner's replay and its Sampled Replay selection were recorded, unrendered.
+    assert open_dataset(replay / "replay").num_steps == 500
+    assert open_dataset(replay).num_episodes == 1 and not open_dataset(replay).rendered
+    stamp = (out / "expert.json").stat().st_mtime_ns
+    train_expert("cartpole-balance", **kwargs)  # finished: skipped
+    assert (out / "expert.json").stat().st_mtime_ns == stamp

@@ -254,8 +254,6 @@ def test_input_validation():
     with pytest.raises(ValueError, match="context_len"):
         model.encode_observations(long_obs)
     oe, ae = model.encode_observations(obs), model.encode_actions(actions)
-    with pytest.raises(ValueError, match="max_timestep"):
-        model.embed_tokens(oe, ae, ts + model.config.max_timestep)
     with pytest.raises(ValueError, match="timestep"):
         model.embed_tokens(oe, ae, ts.float())
     with pytest.raises(ValueError, match="attn_mask"):

@@ -259,6 +259,12 @@ def select_episodes(returns: np.ndarray, select: str, fraction: float, seed: int
     return np.sort(chosen)
 
 
+def first_steps(start_steps: np.ndarray, lengths: np.ndarray, steps: int) -> np.ndarray:
+    """Indices of the episodes that lie wholly within each learner's first ``steps`` steps."""
+    start_steps = np.asarray(start_steps, dtype=np.int64)
+    return np.flatnonzero(start_steps + np.asarray(lengths, dtype=np.int64) <= steps)
+
+
 def derive_dataset(
     source: str | os.PathLike,
     out: str | os.PathLike,
@@ -266,18 +272,26 @@ def derive_dataset(
     *,
     fraction: float = DEFAULT_FRACTION,
     seed: int = 0,
+    steps: int | None = None,
     chunk_episodes: int = DEFAULT_CHUNK_EPISODES,
 ) -> Path:
-    """Write the ``select`` subset (``sampled-replay`` or ``expert``) of a replay dataset to ``out``."""
+    """Write a subset of a learner's replay dataset to ``out``: ``sampled-replay`` or ``expert``
+    (a ``fraction`` of its episodes), or ``exploratory`` (its first ``steps`` steps: the same
+    episodes a learner of the same seed and settings stopped after ``steps`` would record)."""
     src = Dataset(source, verify=True)
-    chosen = select_episodes(src.episode_returns, select, fraction, seed)
     behavior = dict(src.meta["behavior"])
-    behavior["settings"] = {
-        **behavior.get("settings", {}),
-        "select": select,
-        "fraction": fraction,
-        "select_seed": seed,
-    }
+    if select == "exploratory":
+        if steps is None or steps < 1:
+            raise ValueError("select='exploratory' needs steps >= 1 (each learner's first steps)")
+        starts = src.meta["episodes"]["start_steps"]
+        if any(s is None for s in starts):
+            raise ValueError(f"{source}: episodes carry no start steps; is it a learner's replay?")
+        chosen = first_steps(starts, src.episode_lengths, steps)
+        settings = {"select": "exploratory", "steps": steps}
+    else:
+        chosen = select_episodes(src.episode_returns, select, fraction, seed)
+        settings = {"select": select, "fraction": fraction, "select_seed": seed}
+    behavior["settings"] = {**behavior.get("settings", {}), **settings}
     identity = {
         k: src.meta[k]
         for k in ("task", "env_id", "action_dim", "state_dim", "action_repeat", "episode_length")

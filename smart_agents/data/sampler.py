@@ -143,6 +143,10 @@ class WindowDataset(torch.utils.data.Dataset):
         self.weights = self._weights(weights)
         self._cum_weights = np.cumsum(self.weights)
         self.num_windows = sum(s.num_windows for s in self.sources)
+        # The largest window start step: a model's start-step table must reach it.
+        self.max_start_step = max(
+            (int(np.max(s.ep_windows)) - 1 for s in self.sources if s.num_windows), default=0
+        )
         total = int(epoch_size) if epoch_size is not None else self.num_windows
         self._len = total // self.world_size
         if self._len < 1:
