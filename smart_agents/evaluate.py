@@ -8,8 +8,8 @@ relative improvement over training from scratch, ``(method - scratch) / scratch`
 
 Command line (``smart-agents evaluate``, see :func:`add_evaluate`)::
 
-    smart-agents evaluate CHECKPOINT --task walker-walk --episodes 50 --num-envs 2 \\
-        [--seed 0] [--vectorization async] [--video rollout.mp4] [--out results.json]
+    smart-agents evaluate CHECKPOINT --task walker-walk --episodes 50 [--num-envs 25] \\
+        [--seed 0] [--vectorization sync] [--video rollout.mp4] [--out results.json]
 """
 
 from __future__ import annotations
@@ -35,6 +35,11 @@ if TYPE_CHECKING:
     from smart_agents.policy import SMARTPolicy
 
 VECTORIZATIONS = ("async", "sync")
+# Many envs in this process, one batched predict per step: the policy's cost per env falls with
+# the batch (about 1 ms per env at 10-50 envs for the small preset here, against ~3 ms per env
+# step), and a second process's round trip costs about an env step on a 2-core machine.
+DEFAULT_VECTORIZATION = "sync"
+DEFAULT_EVAL_ENVS = 25
 VIDEO_FPS = 30
 
 
@@ -82,8 +87,8 @@ class EvalResult:
 def make_eval_envs(
     meta: CheckpointMeta,
     task: str,
-    num_envs: int = 2,
-    vectorization: str = "async",
+    num_envs: int = DEFAULT_EVAL_ENVS,
+    vectorization: str = DEFAULT_VECTORIZATION,
     max_episode_steps: int | None = None,
 ):
     """Gymnasium vector envs of ``task`` rendered as the checkpoint's frames were, no autoreset."""
@@ -118,9 +123,9 @@ def evaluate(
     policy: SMARTPolicy,
     task: str | None = None,
     n_episodes: int = 50,
-    num_envs: int = 2,
+    num_envs: int | None = None,
     seed: int = 0,
-    vectorization: str = "async",
+    vectorization: str = DEFAULT_VECTORIZATION,
     video_path: str | os.PathLike | None = None,
     max_episode_steps: int | None = None,
 ) -> EvalResult:
@@ -129,6 +134,9 @@ def evaluate(
     ``policy`` is a :class:`~smart_agents.policy.SMARTPolicy` or anything with its protocol:
     ``task``, ``set_task``, ``meta`` (render settings, action repeat, tasks), ``source``,
     ``check_env``, ``reset``, ``predict`` and ``observe_reward``.
+
+    ``num_envs`` envs (default ``min(n_episodes, DEFAULT_EVAL_ENVS)``) step in this process
+    (``vectorization="sync"``) or one process each (``"async"``).
 
     ``video_path`` records episode 0 (``.mp4`` needs imageio-ffmpeg; without it a GIF is
     written beside it). ``max_episode_steps`` shortens episodes (quick checks only).
@@ -143,7 +151,7 @@ def evaluate(
             "name the task to evaluate"
         )
     task = policy.task
-    n = min(num_envs, n_episodes)
+    n = min(num_envs or DEFAULT_EVAL_ENVS, n_episodes)
     envs = make_eval_envs(policy.meta, task, n, vectorization, max_episode_steps)
     t0 = time.perf_counter()
     try:
@@ -209,9 +217,9 @@ def make_evaluator(
     meta: CheckpointMeta,
     task: str,
     n_episodes: int = 10,
-    num_envs: int = 2,
+    num_envs: int | None = None,
     seed: int = 0,
-    vectorization: str = "async",
+    vectorization: str = DEFAULT_VECTORIZATION,
     precision: str = "auto",
     target_return: float | None = None,
     max_episode_steps: int | None = None,
@@ -418,9 +426,11 @@ def add_evaluate(subparsers) -> None:
         "--task", default=None, help="catalog task (default: the checkpoint's only task)"
     )
     p.add_argument("--episodes", type=int, default=50)
-    p.add_argument("--num-envs", type=int, default=2)
+    p.add_argument(
+        "--num-envs", type=int, default=None, help=f"default min(episodes, {DEFAULT_EVAL_ENVS})"
+    )
     p.add_argument("--seed", type=int, default=0, help="episode i is seeded seed + i")
-    p.add_argument("--vectorization", choices=VECTORIZATIONS, default="async")
+    p.add_argument("--vectorization", choices=VECTORIZATIONS, default=DEFAULT_VECTORIZATION)
     p.add_argument("--precision", choices=("auto", "bf16", "fp32"), default="auto")
     p.add_argument("--target-return", type=float, default=None, help="RTG checkpoints only")
     p.add_argument("--device", default=None)

@@ -54,7 +54,7 @@ class FinetuneConfig:
     freeze_encoder: bool = False
     auxiliary: bool = False  # add the pretraining terms as auxiliary losses
     eval_episodes: int = 10
-    eval_envs: int = 2
+    eval_envs: int | None = None  # None: evaluate()'s default (many envs in this process)
     eval_seed: int = 1000  # evaluation episodes are seeded apart from the data's
     target_return: float | None = None  # RTG: default the task's expert score
     train: TrainConfig = field(default_factory=lambda: TrainConfig(epochs=20))
@@ -247,7 +247,7 @@ def add_finetune(subparsers) -> None:
     p.add_argument(
         "--eval-episodes", type=int, default=10, help="per epoch; 0 turns evaluation off"
     )
-    p.add_argument("--eval-envs", type=int, default=2)
+    p.add_argument("--eval-envs", type=int, default=None, help="default: min(episodes, 25), in this process")
     p.add_argument("--target-return", type=float, default=None, help="RTG (default: expert score)")
     add_train_arguments(p, TrainConfig(epochs=20))
     p.set_defaults(func=run_finetune)

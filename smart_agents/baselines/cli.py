@@ -74,7 +74,7 @@ def add_baseline(subparsers) -> None:
     ft.add_argument(
         "--eval-episodes", type=int, default=0, help="evaluate after each epoch (keeps best/)"
     )
-    ft.add_argument("--eval-envs", type=int, default=2)
+    ft.add_argument("--eval-envs", type=int, default=None)
     add_train_arguments(ft, TrainConfig(epochs=DOWNSTREAM_EPOCHS))
     ft.set_defaults(func=cmd_dt_finetune)
 
@@ -122,7 +122,7 @@ def add_baseline(subparsers) -> None:
     )
     sb3.add_argument("--device", default="auto")
     sb3.add_argument("--eval-episodes", type=int, default=50, help="0 skips the evaluation")
-    sb3.add_argument("--eval-envs", type=int, default=2)
+    sb3.add_argument("--eval-envs", type=int, default=None)
     sb3.add_argument("--quiet", action="store_true", help="no progress bar")
     sb3.set_defaults(func=cmd_sb3)
 
@@ -133,9 +133,9 @@ def add_baseline(subparsers) -> None:
     ev.add_argument("folder", help="checkpoint folder (DT, SB3 policy or Control Transformer)")
     ev.add_argument("--task", default=None, help="default: the folder's only task")
     ev.add_argument("--episodes", type=int, default=50)
-    ev.add_argument("--num-envs", type=int, default=2)
+    ev.add_argument("--num-envs", type=int, default=None, help="default min(episodes, 25)")
     ev.add_argument("--seed", type=int, default=0, help="episode i is seeded seed + i")
-    ev.add_argument("--vectorization", choices=("async", "sync"), default="async")
+    ev.add_argument("--vectorization", choices=("async", "sync"), default="sync")
     ev.add_argument("--target-return", type=float, default=None, help="DT / RTG checkpoints")
     ev.add_argument("--name", default=None, help="method name in results.json (default: folder)")
     ev.add_argument("--out", default=None, metavar="PATH", help="write results.json here")

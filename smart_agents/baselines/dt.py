@@ -705,9 +705,9 @@ def make_dt_evaluator(
     meta: DTCheckpointMeta,
     task: str,
     n_episodes: int = 10,
-    num_envs: int = 2,
+    num_envs: int | None = None,
     seed: int = 0,
-    vectorization: str = "async",
+    vectorization: str = "sync",
     target_return: float | None = None,
 ) -> Evaluator:
     """An evaluator for the trainer: ``(model, epoch) -> {"return_mean", "return_std", ...}``."""
@@ -801,7 +801,7 @@ def finetune_dt(
     evaluator: Evaluator | None = None,
     *,
     eval_episodes: int = 0,
-    eval_envs: int = 2,
+    eval_envs: int | None = None,
     model_preset: str = "paper",
     model_overrides: dict[str, Any] | None = None,
     context_len: int = 30,

@@ -1,0 +1,133 @@
+"""The fast training step: each lever against its plain counterpart, and whole runs against fp32.
+
+Tolerances: the CPU-only levers (explicit attention, the folded /255, channels-last) change
+only the order of floating-point operations, so in fp32 they agree with the plain computation to
+1e-5. bf16 keeps 8 bits of mantissa; over 50 steps its losses stay within 5% of the fp32 run's
+(measured: under 2%).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+from data_helpers import write_synthetic
+
+from smart_agents.model import (
+    ControlTransformer,
+    ControlTransformerConfig,
+    SelfAttention,
+    causal_mask,
+    dropout,
+    inverse_mask,
+    prepare_frames,
+)
+from smart_agents.precision import cpu_supports_bf16
+from smart_agents.pretrain import PretrainConfig, pretrain
+from smart_agents.train import TrainConfig
+
+SIZE = 36
+BF16_LOSS_RTOL = 0.05
+
+
+def test_explicit_attention_matches_sdpa():
+    torch.manual_seed(0)
+    cfg = ControlTransformerConfig.preset("tiny", dropout=0.0)
+    attn = SelfAttention(cfg).eval()
+    x = torch.randn(3, 12, cfg.d_model)
+    for mask in (causal_mask(6), inverse_mask(6)):
+        q, k, v = attn.qkv(x).split(cfg.d_model, dim=2)
+        q, k, v = (t.view(3, 12, cfg.n_head, -1).transpose(1, 2) for t in (q, k, v))
+        ref = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        ref = attn.proj(ref.transpose(1, 2).reshape(3, 12, cfg.d_model))
+        torch.testing.assert_close(attn(x, mask), ref, rtol=1e-5, atol=1e-6)
+
+
+def test_dropout_keeps_the_rate_and_the_expectation():
+    x = torch.ones(400_000)
+    torch.manual_seed(1)
+    y = dropout(x, 0.1, training=True)
+    dropped = (y == 0).float().mean().item()
+    # 4 standard deviations of a binomial proportion at n = 400K
+    assert abs(dropped - 0.1) < 4 * math.sqrt(0.1 * 0.9 / x.numel())
+    assert y.mean().item() == pytest.approx(1.0, abs=4e-3)
+    kept = torch.unique(y[y != 0])
+    assert kept.numel() == 1 and kept.item() == pytest.approx(1 / (1 - 3277 / 32768))
+    torch.manual_seed(1)
+    assert torch.equal(dropout(x, 0.1, training=True), y)  # the global RNG decides the mask
+    assert dropout(x, 0.1, training=False) is x and dropout(x, 0.0, training=True) is x
+    odd = torch.randn(3, 5, 7)  # a size that is not a multiple of four
+    assert dropout(odd, 0.5, training=True).shape == odd.shape
+
+
+def test_frame_encoder_matches_the_plain_float_pipeline():
+    torch.manual_seed(0)
+    model = ControlTransformer(ControlTransformerConfig.preset("tiny"))
+    tok = model.obs_tokenizer
+    frames = torch.randint(0, 256, (2, 3, 3, SIZE, SIZE), dtype=torch.uint8)
+    x = frames.reshape(-1, 3, SIZE, SIZE).float() / 255.0
+    ref = torch.tanh(tok.proj(tok.convs(x).flatten(1))).reshape(2, 3, -1)
+    torch.testing.assert_close(model.encode_observations(frames), ref, rtol=1e-5, atol=1e-6)
+    prepared = prepare_frames(frames)
+    assert prepared.is_contiguous(memory_format=torch.channels_last)
+    torch.testing.assert_close(tok(prepared).reshape(2, 3, -1), ref, rtol=1e-5, atol=1e-6)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert prepare_frames(frames).dtype == torch.bfloat16
+    # 0..255 survive the cast to bf16 exactly
+    assert torch.equal(prepared.bfloat16().float(), prepared)
+
+
+def _losses(out) -> list[dict[str, float]]:
+    with open(out / "log.csv", newline="") as f:
+        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
+
+
+def _run(datasets, out, precision: str) -> list[dict[str, float]]:
+    cfg = PretrainConfig(
+        datasets=datasets,
+        model_preset="tiny",
+        context_len=6,
+        train=TrainConfig(
+            out_dir=str(out),
+            epochs=1,
+            steps_per_epoch=50,
+            batch_size=4,
+            num_workers=0,
+            precision=precision,
+            log_every=1,
+            threads=1,
+        ),
+    )
+    pretrain(cfg)
+    return _losses(out)
+
+
+@pytest.mark.skipif(not cpu_supports_bf16(), reason="this CPU has no native bf16")
+def test_fast_bf16_step_losses_match_fp32_over_50_steps(tmp_path):
+    data = [str(write_synthetic(tmp_path / "d", "walker-walk", [40, 45, 50], size=SIZE))]
+    plain = _run(data, tmp_path / "fp32", "fp32")
+    fast = _run(data, tmp_path / "bf16", "bf16")
+    assert len(plain) == len(fast) == 50
+    for term in ("forward", "inverse", "masked_control", "loss"):
+        a = torch.tensor([r[term] for r in plain])
+        b = torch.tensor([r[term] for r in fast])
+        rel = ((a - b).abs() / a.abs().clamp_min(1e-6)).mean().item()
+        assert rel < BF16_LOSS_RTOL, f"{term}: mean relative difference {rel:.4f}"
+    assert plain[-1]["loss"] < plain[0]["loss"] and fast[-1]["loss"] < fast[0]["loss"]
+
+
+def test_trainer_rejects_windows_beyond_the_start_step_table(tmp_path):
+    data = [str(write_synthetic(tmp_path / "d", "walker-walk", [40, 45], size=SIZE))]
+    cfg = PretrainConfig(
+        datasets=data,
+        model_preset="tiny",
+        model_overrides={"max_timestep": 10},
+        context_len=6,
+        train=TrainConfig(out_dir=str(tmp_path / "o"), epochs=1, steps_per_epoch=2,
+                          batch_size=2, num_workers=0, precision="fp32"),
+    )
+    with pytest.raises(ValueError, match="max_timestep=10"):
+        pretrain(cfg)
