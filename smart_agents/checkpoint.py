@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,6 +19,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from smart_agents.data.action_space import ActionSpaceLayout
+from smart_agents.files import atomic_write, atomic_write_text
 from smart_agents.model import ControlTransformer, ControlTransformerConfig
 
 FORMAT = "smart-agents/control-transformer"
@@ -124,18 +123,6 @@ def parse_config_fields(
     return model_cfg, layout
 
 
-def atomic_write(path: Path, write: Callable[[str], None]) -> None:
-    """Write a file through ``write(tmp_path)`` and rename it into place: never half-written."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-
-
 def write_checkpoint_files(
     out: Path, model: torch.nn.Module, config: dict[str, Any], card: str | None
 ) -> Path:
@@ -144,10 +131,9 @@ def write_checkpoint_files(
     # Cloned: safetensors refuses tensors that share storage (e.g. SB3 PPO's shared extractor).
     state = {k: v.detach().to("cpu").contiguous().clone() for k, v in model.state_dict().items()}
     atomic_write(out / WEIGHTS_NAME, lambda p: save_file(state, p, metadata={"format": "pt"}))
-    text = json.dumps(config, indent=2) + "\n"
-    atomic_write(out / CONFIG_NAME, lambda p: Path(p).write_text(text))
+    atomic_write_text(out / CONFIG_NAME, json.dumps(config, indent=2) + "\n")
     if card is not None:
-        atomic_write(out / CARD_NAME, lambda p: Path(p).write_text(card))
+        atomic_write_text(out / CARD_NAME, card)
     return out
 
 

@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from smart_agents.catalog import get_task
+from smart_agents.files import atomic_write_json
 
 if TYPE_CHECKING:
     from smart_agents.checkpoint import CheckpointMeta
@@ -312,10 +313,7 @@ def write_results_json(
         },
         **metadata,
     }
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(payload, indent=2) + "\n")
-    os.replace(tmp, path)
-    return path
+    return atomic_write_json(path, payload)
 
 
 def _figure(width: float = 6.0, height: float = 4.0):

@@ -44,6 +44,7 @@ from tqdm.auto import tqdm
 
 from smart_agents.checkpoint import CheckpointMeta, save_checkpoint
 from smart_agents.data.sampler import WindowDataset, collate
+from smart_agents.files import atomic_write, replace_dir
 from smart_agents.model import ControlTransformer, dataclass_from_dict
 from smart_agents.objectives import make_momentum_encoder
 from smart_agents.precision import PRECISIONS, autocast_dtype
@@ -184,17 +185,6 @@ def _load_optimizer(
     optimizer.load_state_dict({"state": state, "param_groups": groups["param_groups"]})
 
 
-def _atomic_dir_replace(tmp: Path, final: Path) -> None:
-    old = final.with_name(final.name + ".old")
-    if final.exists():
-        if old.exists():
-            shutil.rmtree(old)
-        os.replace(final, old)
-    os.replace(tmp, final)
-    if old.exists():
-        shutil.rmtree(old)
-
-
 # -- the trainer ---------------------------------------------------------------------------
 
 
@@ -315,16 +305,13 @@ class Trainer:
                 "world_size": self.world_size,
             }
             (tmp / "state.json").write_text(json.dumps(state, indent=1))
-            _atomic_dir_replace(tmp, final)
+            replace_dir(tmp, final)
         if self.world_size > 1:
             dist.barrier()
         rng = {"torch": torch.get_rng_state(), "generator": self.generator.get_state()}
         if self.device.type == "cuda":
             rng["cuda"] = torch.cuda.get_rng_state(self.device)
-        rng_path = final / f"rng-rank{self.rank}.safetensors"
-        tmp_rng = rng_path.with_name(rng_path.name + ".tmp")
-        save_file(rng, str(tmp_rng))
-        os.replace(tmp_rng, rng_path)
+        atomic_write(final / f"rng-rank{self.rank}.safetensors", lambda p: save_file(rng, p))
         if self.world_size > 1:
             dist.barrier()
 

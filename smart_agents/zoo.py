@@ -17,7 +17,6 @@ function also takes ``zoo_dir`` explicitly.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import re
@@ -26,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from smart_agents import resources
+from smart_agents.files import atomic_write_text, sha256_file
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -37,7 +37,6 @@ ZOO_ENV = "SMART_AGENTS_ZOO"
 WEIGHTS_NAME = "model.safetensors"
 _SHA256 = re.compile(r"[0-9a-f]{64}")
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
-_READ_CHUNK = 1 << 20
 
 
 class ZooError(ValueError):
@@ -155,14 +154,6 @@ def local_folder(entry: ZooEntry, zoo_dir: str | os.PathLike | None = None) -> P
     return directory(zoo_dir) / entry.path
 
 
-def sha256_file(path: str | os.PathLike) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(_READ_CHUNK):
-            digest.update(chunk)
-    return digest.hexdigest()
-
-
 def verify(entry: ZooEntry, folder: str | os.PathLike) -> Path:
     """Check ``folder/model.safetensors`` against the entry's size and sha256; return the folder."""
     weights = Path(folder) / WEIGHTS_NAME
@@ -246,9 +237,7 @@ def _write_registry(path: Path, registry: dict[str, ZooEntry]) -> None:
             if value is not None:
                 # JSON string escapes are valid TOML basic-string escapes.
                 lines.append(f"{key} = {value if isinstance(value, int) else json.dumps(value)}")
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text("\n".join(lines) + "\n")
-    os.replace(tmp, path)
+    atomic_write_text(path, "\n".join(lines) + "\n")
 
 
 def format_table(items: list[ZooEntry] | None = None) -> str:

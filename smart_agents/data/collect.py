@@ -22,7 +22,6 @@ checking that they come out identical, then writing the rest.
 
 from __future__ import annotations
 
-import hashlib
 import os
 import warnings
 from dataclasses import asdict, dataclass, field
@@ -45,6 +44,7 @@ from smart_agents.data.behavior import (
 from smart_agents.data.render import DEFAULT_RENDER_WORKERS, render_dataset
 from smart_agents.data.store import META_FILE, Dataset, DatasetWriter
 from smart_agents.dmc import DMCStateEnv
+from smart_agents.files import sha256_file
 from smart_agents.resources import zoo_dir
 
 KINDS = ("random", "learner", "expert")
@@ -138,10 +138,8 @@ def _identity(
         settings.update(seed=config.seed)
     if config.kind == "expert":
         d = _expert_dir(config)
-        h = hashlib.sha256()
-        for name in (EXPERT_CONFIG, EXPERT_WEIGHTS):
-            h.update((d / name).read_bytes())
-        settings.update(expert_sha256=h.hexdigest(), deterministic=config.deterministic)
+        digest = sha256_file(d / EXPERT_CONFIG, d / EXPERT_WEIGHTS)
+        settings.update(expert_sha256=digest, deterministic=config.deterministic)
     return {
         "task": spec.name,
         "env_id": spec.env_id,

@@ -31,6 +31,7 @@ from smart_agents.data.behavior import (
     run_episode,
 )
 from smart_agents.dmc import DMCStateEnv
+from smart_agents.files import atomic_write_json
 from smart_agents.resources import zoo_dir
 
 EXPERT_CARD = "README.md"
@@ -91,7 +92,9 @@ def evaluate_expert(
     expert = load_expert(directory)
     env = DMCStateEnv(expert.task, action_repeat=expert.action_repeat)
     returns = [
-        run_episode(env, lambda obs, _rng: expert.act(obs, deterministic=True), seed, i).episode_return
+        run_episode(
+            env, lambda obs, _rng: expert.act(obs, deterministic=True), seed, i
+        ).episode_return
         for i in range(episodes)
     ]
     return ExpertEvaluation(
@@ -113,25 +116,25 @@ def expert_card(config: dict) -> str:
     learner = trained["learner"]
     return f"""# Expert: {spec.name}
 
-Stable-Baselines3 SAC (MlpPolicy {learner['net_arch']}) trained on the proprioceptive state of
-`{spec.name}` with action repeat {config['action_repeat']}, seed {trained['seed']}, for
-{trained['steps']:,} agent steps ({learner['gradient_steps']} gradient step(s) every
-{learner['train_freq']} step(s), batch {learner['batch_size']}, {learner['learning_starts']} steps of
+Stable-Baselines3 SAC (MlpPolicy {learner["net_arch"]}) trained on the proprioceptive state of
+`{spec.name}` with action repeat {config["action_repeat"]}, seed {trained["seed"]}, for
+{trained["steps"]:,} agent steps ({learner["gradient_steps"]} gradient step(s) every
+{learner["train_freq"]} step(s), batch {learner["batch_size"]}, {learner["learning_starts"]} steps of
 uniform actions first). Only the actor is kept (`{EXPERT_WEIGHTS}`, safetensors; architecture in
 `{EXPERT_CONFIG}`).
 
-- Return over {ev['episodes']} fresh episodes (mean action): **{reached}**.
-- Wall time of the learner: {trained['wall_time_s'] / 60:.1f} min on one CPU thread.
+- Return over {ev["episodes"]} fresh episodes (mean action): **{reached}**.
+- Wall time of the learner: {trained["wall_time_s"] / 60:.1f} min on one CPU thread.
 - Normalised scores always divide by the catalog's expert score, whatever this expert reached.
 
 Made by:
 
 ```bash
-smart-agents expert train {spec.name} --steps {trained['steps']} --seed {trained['seed']}
+smart-agents expert train {spec.name} --steps {trained["steps"]} --seed {trained["seed"]}
 ```
 
 Its recorded replay (unrendered) is what `smart-agents collect {spec.name} --kind learner
---select sampled-replay --steps {trained['steps']} --seed {trained['seed']}` rebuilds; the BC
+--select sampled-replay --steps {trained["steps"]} --seed {trained["seed"]}` rebuilds; the BC
 demonstrations come from this actor: `smart-agents collect {spec.name} --kind expert --steps 5000`.
 """
 
@@ -199,8 +202,6 @@ def train_expert(
     }
     config["evaluation"] = evaluation.to_dict()
     config["catalog_expert_score"] = spec.expert_score
-    tmp = config_path.with_name(config_path.name + ".tmp")
-    tmp.write_text(json.dumps(config, indent=1))
-    os.replace(tmp, config_path)
+    atomic_write_json(config_path, config, indent=1)
     (out / EXPERT_CARD).write_text(expert_card(config))
     return out

@@ -32,7 +32,6 @@ shared by every process and DataLoader worker reading the dataset; nothing is co
 from __future__ import annotations
 
 import fcntl
-import hashlib
 import json
 import math
 import os
@@ -45,15 +44,15 @@ from typing import Any
 
 import numpy as np
 
+from smart_agents.files import TMP_PREFIX, atomic_write_json, fsync_dir, sha256_file
+
 FORMAT = "smart-agents-dataset"
 FORMAT_VERSION = 1
 META_FILE = "meta.json"
 CHUNK_FILE = "chunk.json"
 CHUNK_PREFIX = "chunk-"
-TMP_PREFIX = ".tmp-"
 LOCK_FILE = ".lock"
 VERIFY_CACHE_FILE = ".verified.json"
-HASH_BLOCK = 1 << 22
 
 # Fields that identify what a dataset is; a resumed collection must match them exactly.
 IDENTITY_KEYS = (
@@ -96,32 +95,9 @@ class DatasetError(ValueError):
 # ----------------------------------------------------------------------------- atomic file helpers
 
 
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def write_json_atomic(path: Path, obj: Any) -> None:
-    """Write JSON through a temporary file and ``os.replace``: readers see old or new, never half."""
-    path = Path(path)
-    tmp = path.with_name(f"{TMP_PREFIX}{path.name}.{os.getpid()}")
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(HASH_BLOCK):
-            h.update(block)
-    return h.hexdigest()
+    """The store's JSON files: replaced atomically and fsynced (a collection survives a crash)."""
+    atomic_write_json(path, obj, indent=1, durable=True)
 
 
 def save_array(path: Path, array: np.ndarray) -> dict:
@@ -803,9 +779,9 @@ class DatasetWriter:
             "render": self.meta.get("render") if "frames" in arrays else None,
         }
         write_json_atomic(tmp / CHUNK_FILE, info)
-        _fsync_dir(tmp)
+        fsync_dir(tmp)
         os.rename(tmp, self.path / name)
-        _fsync_dir(self.path)
+        fsync_dir(self.path)
         self._buffer = []
         self.chunks.append(info)
         self._write_meta()

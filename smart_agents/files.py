@@ -1,0 +1,100 @@
+"""Files that are never half-written, and their sha256.
+
+Every file the library writes for later reading (checkpoints, datasets' JSON, the zoo registry,
+results, resume state) goes through :func:`atomic_write`: the bytes go to a temporary file in the
+same folder, which is then renamed over the target, so a reader (or a run killed mid-write)
+sees the old file or the new one, never a mix. Temporary names start with :data:`TMP_PREFIX`,
+so a folder's owner can sweep what a killed writer left behind.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+TMP_PREFIX = ".tmp-"
+HASH_BLOCK = 1 << 22  # bytes read per update while hashing
+
+
+def fsync_dir(path: str | os.PathLike) -> None:
+    """Make a folder's entries (a rename into it) survive a power loss, not only a kill."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def atomic_write(
+    path: str | os.PathLike, write: Callable[[str], None], *, durable: bool = False
+) -> Path:
+    """Write ``path`` through ``write(tmp_path)`` and rename it into place.
+
+    ``durable`` also fsyncs the file and its folder (datasets: a collection must survive a crash
+    of the machine, not only of the process).
+    """
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f"{TMP_PREFIX}{path.name}.")
+    os.close(fd)
+    try:
+        write(tmp)
+        if durable:
+            with open(tmp, "rb+") as f:
+                os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+    if durable:
+        fsync_dir(path.parent)
+    return path
+
+
+def atomic_write_text(path: str | os.PathLike, text: str, *, durable: bool = False) -> Path:
+    return atomic_write(path, lambda tmp: Path(tmp).write_text(text), durable=durable)
+
+
+def atomic_write_json(
+    path: str | os.PathLike, obj: Any, *, indent: int = 2, durable: bool = False
+) -> Path:
+    return atomic_write_text(path, json.dumps(obj, indent=indent) + "\n", durable=durable)
+
+
+def replace_dir(tmp: str | os.PathLike, final: str | os.PathLike) -> None:
+    """Swap a fully written folder ``tmp`` in for ``final``; a kill leaves one of them whole."""
+    tmp, final = Path(tmp), Path(final)
+    old = final.with_name(final.name + ".old")
+    if final.exists():
+        if old.exists():
+            shutil.rmtree(old)
+        os.replace(final, old)
+    os.replace(tmp, final)
+    if old.exists():
+        shutil.rmtree(old)
+
+
+def sha256_file(path: str | os.PathLike, *more: str | os.PathLike) -> str:
+    """Hex sha256 of a file's bytes (of several files' bytes, concatenated in order)."""
+    digest = hashlib.sha256()
+    for p in (path, *more):
+        with open(p, "rb") as f:
+            while block := f.read(HASH_BLOCK):
+                digest.update(block)
+    return digest.hexdigest()
+
+
+__all__ = [
+    "TMP_PREFIX",
+    "atomic_write",
+    "atomic_write_json",
+    "atomic_write_text",
+    "fsync_dir",
+    "replace_dir",
+    "sha256_file",
+]

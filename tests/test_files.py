@@ -1,0 +1,34 @@
+"""Atomic writes and sha256: never a half-written file, one digest for one or several files."""
+
+import hashlib
+
+import pytest
+
+from smart_agents.files import TMP_PREFIX, atomic_write, atomic_write_json, sha256_file
+
+
+def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path):
+    path = atomic_write_json(tmp_path / "a.json", {"v": 1})
+    assert path.read_text() == '{\n  "v": 1\n}\n'
+
+    def half_written(tmp):
+        with open(tmp, "w") as f:
+            f.write('{"v": ')
+        raise OSError("disk full")
+
+    with pytest.raises(OSError, match="disk full"):
+        atomic_write(path, half_written, durable=True)
+    assert path.read_text() == '{\n  "v": 1\n}\n'
+    assert [p.name for p in tmp_path.iterdir()] == ["a.json"]
+    atomic_write_json(path, {"v": 2}, indent=1, durable=True)
+    assert path.read_text() == '{\n "v": 2\n}\n'
+    assert not any(p.name.startswith(TMP_PREFIX) for p in tmp_path.iterdir())
+
+
+def test_sha256_of_one_file_and_of_files_in_order(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    a.write_bytes(b"x" * 5_000_001)  # more than one read block
+    b.write_bytes(b"yz")
+    assert sha256_file(a) == hashlib.sha256(a.read_bytes()).hexdigest()
+    assert sha256_file(a, b) == hashlib.sha256(a.read_bytes() + b"yz").hexdigest()
+    assert sha256_file(b, a) != sha256_file(a, b)
