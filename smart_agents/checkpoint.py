@@ -4,6 +4,10 @@ The layout is that of ``huggingface_hub.ModelHubMixin``, so a folder can be push
 it is. ``config.json`` holds everything needed to rebuild the model and to use it in an env:
 the model config, the action-space layout of the tasks it was trained on, the render settings
 and action repeat of its frames, and free-form training facts for the model card.
+
+:class:`CheckpointMeta` is the Control Transformer's ``config.json``; another model family (the
+Decision Transformer baseline) subclasses it with its own format name, config and module, and
+then saves, loads and gets its model card through the same functions.
 """
 
 from __future__ import annotations
@@ -12,7 +16,7 @@ import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 from safetensors import SafetensorError
@@ -27,6 +31,11 @@ FORMAT_VERSION = 1
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
 CARD_NAME = "README.md"
+POLICY_KINDS = {
+    None: "pretrained (no policy head; finetune before acting)",
+    "bc": "behaviour cloning",
+    "rtg": "return-conditioned (RTG)",
+}
 
 
 class CheckpointError(ValueError):
@@ -35,7 +44,23 @@ class CheckpointError(ValueError):
 
 @dataclass
 class CheckpointMeta:
-    """The contents of ``config.json`` besides the weights."""
+    """The contents of ``config.json`` besides the weights.
+
+    The class variables say which model family the folder holds: its format name (checked on
+    load), config dataclass, module, the policy class that acts with it and its model card's
+    wording.
+    """
+
+    FORMAT: ClassVar[str] = FORMAT
+    FORMAT_VERSION: ClassVar[int] = FORMAT_VERSION
+    CONFIG: ClassVar[type] = ControlTransformerConfig
+    MODEL: ClassVar[type[torch.nn.Module]] = ControlTransformer
+    POLICY: ClassVar[tuple[str, str]] = ("smart_agents", "SMARTPolicy")  # (module, class)
+    CARD_TAGS: ClassVar[tuple[str, ...]] = ("control-transformer", "smart")
+    CARD_SUMMARY: ClassVar[str] = (
+        "A SMART Control Transformer (Self-supervised Multi-task pretrAining with contRol\n"
+        "Transformers, ICLR 2023) for pixel-based DeepMind Control tasks."
+    )
 
     model: ControlTransformerConfig
     action_layout: ActionSpaceLayout
@@ -47,10 +72,15 @@ class CheckpointMeta:
     objectives: dict[str, Any] | None = None
     training: dict[str, Any] = field(default_factory=dict)
 
+    @property
+    def policy_kind(self) -> str:
+        """How the checkpoint acts, in words (for its model card)."""
+        return POLICY_KINDS[self.model.policy_head]
+
     def to_dict(self) -> dict[str, Any]:
         return {
-            "format": FORMAT,
-            "format_version": FORMAT_VERSION,
+            "format": self.FORMAT,
+            "format_version": self.FORMAT_VERSION,
             "model": self.model.to_dict(),
             "action_layout": self.action_layout.to_dict(),
             "tasks": list(self.tasks),
@@ -63,7 +93,7 @@ class CheckpointMeta:
     @classmethod
     def from_dict(cls, d: dict[str, Any], source: str = CONFIG_NAME) -> CheckpointMeta:
         model_cfg, layout = parse_config_fields(
-            d, source, FORMAT, FORMAT_VERSION, ControlTransformerConfig
+            d, source, cls.FORMAT, cls.FORMAT_VERSION, cls.CONFIG
         )
         return cls(
             model=model_cfg,
@@ -76,27 +106,22 @@ class CheckpointMeta:
         )
 
 
-def parse_config_fields(
-    d: dict[str, Any], source: str, fmt: str, version: int, config_cls: type
-) -> tuple[Any, ActionSpaceLayout]:
-    """Check the fields every checkpoint ``config.json`` has; return (model config, layout).
+# The fields of config.json every checkpoint format has, beside its own.
+COMMON_FIELDS: dict[str, type] = {"tasks": list, "render": dict, "action_repeat": int}
+RENDER_FIELDS = ("image_size", "camera_id", "preset")
 
-    ``config_cls`` is the model's config dataclass (its ``from_dict`` validates the ``model``
-    field). Errors name the file and the field.
-    """
+
+def check_config_fields(
+    d: dict[str, Any], source: str, fmt: str, version: int, expected: dict[str, type]
+) -> None:
+    """Check a ``config.json``'s format name and version, that each ``expected`` field is
+    there with its type (and ``render`` with its settings). Errors name the file and field."""
     if d.get("format") != fmt:
         raise CheckpointError(f"{source}: field 'format' must be {fmt!r}, got {d.get('format')!r}")
     if d.get("format_version") != version:
         raise CheckpointError(
             f"{source}: field 'format_version' must be {version}, got {d.get('format_version')!r}"
         )
-    expected = {
-        "model": dict,
-        "action_layout": dict,
-        "tasks": list,
-        "render": dict,
-        "action_repeat": int,
-    }
     for name, kind in expected.items():
         if name not in d:
             raise CheckpointError(f"{source}: missing field {name!r} (expected {kind.__name__})")
@@ -104,9 +129,22 @@ def parse_config_fields(
             raise CheckpointError(
                 f"{source}: field {name!r} must be {kind.__name__}, got {type(d[name]).__name__}"
             )
-    for key in ("image_size", "camera_id", "preset"):
+    for key in RENDER_FIELDS if "render" in expected else ():
         if key not in d["render"]:
             raise CheckpointError(f"{source}: missing field 'render.{key}'")
+
+
+def parse_config_fields(
+    d: dict[str, Any], source: str, fmt: str, version: int, config_cls: type
+) -> tuple[Any, ActionSpaceLayout]:
+    """Check the fields every model checkpoint ``config.json`` has; return (model config,
+    layout).
+
+    ``config_cls`` is the model's config dataclass (its ``from_dict`` validates the ``model``
+    field). Errors name the file and the field.
+    """
+    expected = {"model": dict, "action_layout": dict, **COMMON_FIELDS}
+    check_config_fields(d, source, fmt, version, expected)
     try:
         model_cfg = config_cls.from_dict(d["model"])
     except (ValueError, TypeError) as exc:
@@ -139,7 +177,7 @@ def write_checkpoint_files(
 
 def save_checkpoint(
     directory: str | os.PathLike,
-    model: ControlTransformer,
+    model: torch.nn.Module,
     meta: CheckpointMeta,
     card: str | None = None,
 ) -> Path:
@@ -165,9 +203,11 @@ def read_config_json(directory: str | os.PathLike) -> tuple[dict[str, Any], str]
     return raw, str(path)
 
 
-def read_meta(directory: str | os.PathLike) -> CheckpointMeta:
+def read_meta(
+    directory: str | os.PathLike, meta_class: type[CheckpointMeta] = CheckpointMeta
+) -> CheckpointMeta:
     raw, source = read_config_json(directory)
-    return CheckpointMeta.from_dict(raw, source=source)
+    return meta_class.from_dict(raw, source=source)
 
 
 def load_weights_into(
@@ -206,19 +246,87 @@ def load_state_dict_strict(
 
 
 def load_checkpoint(
-    directory: str | os.PathLike, device: str | torch.device | None = None
-) -> tuple[ControlTransformer, CheckpointMeta]:
-    """Rebuild the model of a checkpoint folder; strict about keys, shapes and config fields."""
-    meta = read_meta(directory)
-    model = load_weights_into(ControlTransformer(meta.model), directory, device)
+    directory: str | os.PathLike,
+    device: str | torch.device | None = None,
+    meta_class: type[CheckpointMeta] = CheckpointMeta,
+) -> tuple[torch.nn.Module, CheckpointMeta]:
+    """Rebuild the model of a checkpoint folder; strict about keys, shapes and config fields.
+
+    ``meta_class`` is the folder's format (default: the Control Transformer's).
+    """
+    meta = read_meta(directory, meta_class)
+    model = load_weights_into(meta_class.MODEL(meta.model), directory, device)
     return model, meta
+
+
+def model_card(
+    meta: CheckpointMeta,
+    name: str | None = None,
+    *,
+    title: str | None = None,
+    command: str | None = None,
+) -> str:
+    """A checkpoint folder's ``README.md``: what it is, how to load it, how it was made.
+
+    ``name`` is what ``from_pretrained`` takes to load it (a zoo name, a Hub repo id); without
+    it the usage example shows a folder path. ``command`` is the command line that made it.
+    """
+    c = meta.model
+    module, policy_class = meta.POLICY
+    # A multi-task checkpoint needs the task to act in; show the first as an example.
+    task_arg = f', task="{meta.tasks[0]}"' if len(meta.tasks) > 1 else ""
+    lines = [
+        "---",
+        "library_name: smart-agents",
+        "tags: [reinforcement-learning, "
+        + ", ".join(meta.CARD_TAGS)
+        + ", deepmind-control, pixels]",
+        "---",
+        f"# {title or name or 'smart-agents checkpoint'}",
+        "",
+        meta.CARD_SUMMARY,
+        "",
+        "| | |",
+        "|---|---|",
+        f"| policy | {meta.policy_kind} |",
+        f"| tasks | {', '.join(meta.tasks)} |",
+        f"| model | d={c.d_model}, {c.n_layer} layers, {c.n_head} heads, context {c.context_len}, "
+        f"action dim {c.action_dim} |",
+        f"| frames | {c.image_size}x{c.image_size} RGB, camera {meta.render.get('camera_id')}, "
+        f"render preset {meta.render.get('preset')}, action repeat {meta.action_repeat} |",
+        "",
+        "## Usage",
+        "",
+        "```python",
+        f"from {module} import {policy_class}",
+        "",
+        f'policy = {policy_class}.from_pretrained("{name or "path/to/folder"}"{task_arg})',
+        "action, _ = policy.predict(obs)  # obs: uint8 (H, W, 3) from the smart_agents env",
+        "```",
+        "",
+    ]
+    if command:
+        lines += ["## Made with", "", "```bash", command, "```", ""]
+    lines += [
+        "## Training",
+        "",
+        "```json",
+        json.dumps({"objectives": meta.objectives, "training": meta.training}, indent=2),
+        "```",
+        "",
+    ]
+    return "\n".join(lines)
 
 
 __all__ = [
     "CheckpointError",
     "CheckpointMeta",
+    "check_config_fields",
     "load_checkpoint",
+    "load_state_dict_strict",
+    "load_weights_into",
+    "model_card",
+    "read_config_json",
     "read_meta",
     "save_checkpoint",
-    "load_state_dict_strict",
 ]

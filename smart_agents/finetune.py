@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import shlex
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,20 +21,28 @@ import torch
 
 from smart_agents import hub
 from smart_agents.catalog import get_task
-from smart_agents.checkpoint import CheckpointMeta, load_checkpoint, load_state_dict_strict
+from smart_agents.checkpoint import (
+    CheckpointMeta,
+    load_checkpoint,
+    load_state_dict_strict,
+    model_card,
+)
 from smart_agents.data.action_space import ActionSpaceError, ActionSpaceLayout
 from smart_agents.data.store import DatasetError, open_dataset
 from smart_agents.model import ControlTransformer, ControlTransformerConfig
 from smart_agents.objectives import ObjectiveConfig, PolicyObjective, PretrainObjective
-from smart_agents.pretrain import (
+from smart_agents.train import (
+    TrainConfig,
+    Trainer,
     add_train_arguments,
-    model_card,
+    command_line,
+    dataset_facts,
     open_windows,
     train_config_from_args,
 )
-from smart_agents.train import TrainConfig, Trainer
 
 METHODS = ("bc", "rtg")
+DOWNSTREAM_EPOCHS = 20  # the paper's downstream epochs
 # Heads a finetuned model adds on top of a pretrained one (absent from pretrained checkpoints).
 _POLICY_PREFIXES = ("bc_head.", "rtg_head.", "rtg_embedding.")
 
@@ -57,7 +63,7 @@ class FinetuneConfig:
     eval_envs: int = 2
     eval_seed: int = 1000  # evaluation episodes are seeded apart from the data's
     target_return: float | None = None  # RTG: default the task's expert score
-    train: TrainConfig = field(default_factory=lambda: TrainConfig(epochs=20))
+    train: TrainConfig = field(default_factory=lambda: TrainConfig(epochs=DOWNSTREAM_EPOCHS))
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -156,6 +162,7 @@ def finetune(
     model, layout, init, start_meta = build_model(
         cfg, dict(data.render), int(data.meta["episode_length"])
     )
+    facts = dataset_facts([data], layout)
     if cfg.freeze_encoder:
         freeze_all_but_policy_head(model)
 
@@ -167,8 +174,8 @@ def finetune(
         model=model.config,
         action_layout=layout,
         tasks=[spec.name],
-        render=dict(data.render),
-        action_repeat=int(data.meta["action_repeat"]),
+        render=facts.render,
+        action_repeat=facts.action_repeat,
         objectives=PolicyObjective(auxiliary).to_dict(),
         training={
             "kind": "finetune",
@@ -199,6 +206,7 @@ def finetune(
         if cfg.eval_episodes > 0
         else None
     )
+    title = f"SMART {cfg.method.upper()} policy for {spec.name} ({init})"
     trainer = Trainer(
         model,
         PolicyObjective(auxiliary),
@@ -206,9 +214,7 @@ def finetune(
         train_cfg,
         meta,
         evaluator=evaluator,
-        card=lambda m: model_card(
-            m, f"SMART {cfg.method.upper()} policy for {spec.name} ({init})", command
-        ),
+        card=lambda m: model_card(m, title=title, command=command),
     )
     last = trainer.fit(resume=resume)
     best = Path(train_cfg.out_dir) / "best"
@@ -249,7 +255,7 @@ def add_finetune(subparsers) -> None:
     )
     p.add_argument("--eval-envs", type=int, default=2)
     p.add_argument("--target-return", type=float, default=None, help="RTG (default: expert score)")
-    add_train_arguments(p, TrainConfig(epochs=20))
+    add_train_arguments(p, TrainConfig(epochs=DOWNSTREAM_EPOCHS))
     p.set_defaults(func=run_finetune)
 
 
@@ -268,9 +274,8 @@ def run_finetune(args) -> int:
         target_return=args.target_return,
         train=train_config_from_args(args),
     )
-    command = "smart-agents " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     try:
-        result = finetune(cfg, resume=args.resume, command=command)
+        result = finetune(cfg, resume=args.resume, command=command_line())
     except KeyboardInterrupt as exc:
         print(exc)
         return 130

@@ -42,7 +42,6 @@ import contextlib
 import copy
 import dataclasses
 import functools
-import json
 import math
 import os
 import tempfile
@@ -58,6 +57,7 @@ from torch import Tensor
 from smart_agents import hub
 from smart_agents.catalog import TaskSpec, get_task
 from smart_agents.checkpoint import CheckpointMeta, load_checkpoint, save_checkpoint
+from smart_agents.checkpoint import model_card as make_model_card
 from smart_agents.data.action_space import ActionSpaceError
 from smart_agents.model import ControlTransformer, causal_mask
 from smart_agents.precision import resolve_precision
@@ -641,54 +641,6 @@ def _weights_key(model: ControlTransformer, tensors: list[Tensor]) -> tuple:
     more than the rest of the bookkeeping together.
     """
     return (id(model.config), *(-1 if t.is_inference() else t._version for t in tensors))
-
-
-def make_model_card(meta: CheckpointMeta, name: str = "smart-checkpoint") -> str:
-    """A README.md for a checkpoint folder: what it is, how to load it, how it was trained."""
-    c = meta.model
-    kind = {
-        None: "pretrained (no policy head; finetune before acting)",
-        "bc": "behaviour cloning",
-        "rtg": "return-conditioned (RTG)",
-    }[c.policy_head]
-    # A multi-task checkpoint needs the task to act in; show the first as an example.
-    task_arg = f', task="{meta.tasks[0]}"' if len(meta.tasks) > 1 else ""
-    lines = [
-        "---",
-        "library_name: smart-agents",
-        "tags: [reinforcement-learning, control-transformer, smart, deepmind-control, pixels]",
-        "---",
-        f"# {name}",
-        "",
-        "A SMART Control Transformer (Self-supervised Multi-task pretrAining with contRol",
-        "Transformers, ICLR 2023) for pixel-based DeepMind Control tasks.",
-        "",
-        "| | |",
-        "|---|---|",
-        f"| policy | {kind} |",
-        f"| tasks | {', '.join(meta.tasks)} |",
-        f"| model | d={c.d_model}, {c.n_layer} layers, {c.n_head} heads, context {c.context_len}, "
-        f"action dim {c.action_dim} |",
-        f"| frames | {c.image_size}x{c.image_size} RGB, camera {meta.render.get('camera_id')}, "
-        f"render preset {meta.render.get('preset')}, action repeat {meta.action_repeat} |",
-        "",
-        "## Usage",
-        "",
-        "```python",
-        "from smart_agents import SMARTPolicy",
-        "",
-        f'policy = SMARTPolicy.from_pretrained("{name}"{task_arg})',
-        "action, _ = policy.predict(obs)  # obs: uint8 (H, W, 3) from the smart_agents env",
-        "```",
-        "",
-        "## Training",
-        "",
-        "```json",
-        json.dumps({"objectives": meta.objectives, "training": meta.training}, indent=2),
-        "```",
-        "",
-    ]
-    return "\n".join(lines)
 
 
 @functools.lru_cache(maxsize=1)

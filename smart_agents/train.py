@@ -8,6 +8,10 @@ state. What is optimised comes from an *objective*: a callable
 ``objective(model, batch, progress, target_encoder, generator) -> {"loss": ..., term: ...}``
 (see ``smart_agents.objectives``), so baselines plug into the same loop.
 
+Beside the loop, the plumbing every training recipe shares: opening this rank's windows
+(:func:`open_windows`), the facts a model must match about its data (:func:`dataset_facts`),
+and the command-line flags, one per :class:`TrainConfig` field (:func:`add_train_arguments`).
+
 Output folder::
 
     out_dir/
@@ -21,15 +25,19 @@ Output folder::
 
 from __future__ import annotations
 
+import argparse
 import csv
 import dataclasses
 import json
 import math
 import os
+import shlex
 import shutil
 import signal
+import sys
 import time
-from collections.abc import Callable
+import typing
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -43,10 +51,12 @@ from torch.utils.data import DataLoader, Subset
 from tqdm.auto import tqdm
 
 from smart_agents.checkpoint import CheckpointMeta, save_checkpoint
+from smart_agents.data.action_space import ActionSpaceLayout
 from smart_agents.data.sampler import WindowDataset, collate
+from smart_agents.data.store import Dataset
 from smart_agents.files import atomic_write, replace_dir
 from smart_agents.model import ControlTransformer, dataclass_from_dict
-from smart_agents.objectives import make_momentum_encoder
+from smart_agents.objectives import MOMENTUM_TAU, make_momentum_encoder
 from smart_agents.precision import PRECISIONS, autocast_dtype
 
 Evaluator = Callable[[ControlTransformer, int], dict[str, float]]
@@ -75,7 +85,7 @@ class TrainConfig:
     threads: int | None = None  # torch intra-op threads per process; None keeps torch's default
     log_every: int = 10
     checkpoint_every: int = 100  # steps between resume checkpoints
-    momentum_tau: float = 0.005
+    momentum_tau: float = MOMENTUM_TAU
 
     def __post_init__(self) -> None:
         if self.precision not in PRECISIONS:
@@ -191,9 +201,10 @@ def _load_optimizer(
 class Trainer:
     """Trains ``model`` on windows from ``dataset`` with ``objective``; see the module docstring.
 
-    ``meta`` describes the checkpoints written (tasks, action layout, render settings);
-    ``evaluator(model, epoch) -> {"return_mean": ..., ...}`` runs after every epoch when given,
-    and the best ``return_mean`` is kept in ``best/``.
+    ``meta`` describes the checkpoints written (tasks, action layout, render settings; its
+    class is their format); ``evaluator(model, epoch) -> {"return_mean": ..., ...}`` runs after
+    every epoch when given, and the best ``return_mean`` is kept in ``best/``; ``card(meta)``
+    writes each checkpoint's model card.
     """
 
     def __init__(
@@ -204,7 +215,7 @@ class Trainer:
         cfg: TrainConfig,
         meta: CheckpointMeta,
         evaluator: Evaluator | None = None,
-        card: Callable[[dict[str, Any]], str] | None = None,
+        card: Callable[[CheckpointMeta], str] | None = None,
     ):
         self.cfg = cfg
         self.device = resolve_device(cfg.device)
@@ -359,11 +370,11 @@ class Trainer:
             **(extra or {}),
         }
         meta = dataclasses.replace(self.meta, model=self.model.config, training=training)
-        card = self.card(meta.to_dict()) if self.card is not None else None
+        card = self.card(meta) if self.card is not None else None
         return self.write_checkpoint(self.out / name, meta, card)
 
-    def write_checkpoint(self, folder: Path, meta, card: str | None) -> Path:
-        """Write the policy checkpoint folder; models with their own format override this."""
+    def write_checkpoint(self, folder: Path, meta: CheckpointMeta, card: str | None) -> Path:
+        """Write the policy checkpoint folder, in ``meta``'s format."""
         return save_checkpoint(folder, self.model, meta, card)
 
     # -- logging -------------------------------------------------------------------------
@@ -536,3 +547,231 @@ class Trainer:
                 f"stopped by signal {self._stop_signal} at step {self.step}; rerun with --resume"
             )
         return last
+
+
+# -- what the loop optimises ---------------------------------------------------------------
+
+
+class Objective(typing.Protocol):
+    """A training objective, as :class:`Trainer` calls it (SMART's, ACL's, DT's, BC / RTG)."""
+
+    uses_momentum_encoder: bool  # the trainer keeps an EMA of the frame encoder for it
+
+    def __call__(
+        self,
+        model: nn.Module,
+        batch: dict[str, Tensor],
+        progress: float,
+        target_encoder: nn.Module | None = None,
+        generator: torch.Generator | None = None,
+    ) -> dict[str, Tensor]:
+        """The loss terms of one batch, and their sum under ``"loss"``; ``progress`` in [0, 1)."""
+        ...
+
+    def log_values(self, progress: float) -> dict[str, float]: ...
+
+    def to_dict(self) -> dict[str, Any]: ...
+
+
+# -- data ----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class DatasetFacts:
+    """What a model trained on a mixture of datasets must match about their data."""
+
+    tasks: list[str]  # in order of first appearance
+    layout: ActionSpaceLayout  # the mixture's common action space
+    render: dict[str, Any]  # the frames' render settings (the first dataset's)
+    action_repeat: int
+    max_timestep: int  # the longest episode, in agent steps: sizes the start-step table
+
+    @property
+    def image_size(self) -> int:
+        return int(self.render["image_size"])
+
+
+def open_datasets(datasets: Sequence[str | os.PathLike | Dataset]) -> list[Dataset]:
+    """Open (and verify) dataset folders; opened :class:`Dataset` objects pass through."""
+    return [d if isinstance(d, Dataset) else Dataset(d) for d in datasets]
+
+
+def dataset_facts(
+    datasets: Sequence[Dataset] | WindowDataset, layout: ActionSpaceLayout | None = None
+) -> DatasetFacts:
+    """Tasks, action layout (default: the mixture's), render settings, action repeat and
+    episode length of opened datasets (or of a :class:`WindowDataset`'s)."""
+    if isinstance(datasets, WindowDataset):
+        layout = layout or datasets.layout
+        datasets = [source.dataset for source in datasets.sources]
+    tasks = list(dict.fromkeys(d.task for d in datasets))
+    first = datasets[0]
+    return DatasetFacts(
+        tasks=tasks,
+        layout=layout or ActionSpaceLayout.from_tasks(tasks),
+        render=dict(first.render),
+        action_repeat=int(first.meta["action_repeat"]),
+        max_timestep=max(int(d.meta["episode_length"]) for d in datasets),
+    )
+
+
+def model_config_for(config_class: type, preset: str, facts: DatasetFacts, **overrides: Any) -> Any:
+    """A model config (``config_class.preset``) sized to the data: frame size, action dim and
+    episode length; ``overrides`` win (``context_len``, ``dropout``, ...)."""
+    sized = {
+        "image_size": facts.image_size,
+        "action_dim": facts.layout.dim,
+        "max_timestep": facts.max_timestep,
+    }
+    return config_class.preset(preset, **{**sized, **overrides})
+
+
+def open_windows(
+    datasets: Sequence[str | os.PathLike | Dataset],
+    context_len: int,
+    train: TrainConfig,
+    weights: str | Sequence[float] | None = None,
+    layout: ActionSpaceLayout | None = None,
+) -> tuple[WindowDataset, TrainConfig, int]:
+    """This rank's training windows, ``train`` with ``steps_per_epoch`` filled in, and the
+    number of distinct windows in the mixture.
+
+    ``context_len`` is the model's (``model.config.context_len``): windows are cut to it.
+    """
+    device = resolve_device(train.device)
+    rank, world_size = init_distributed(device)
+    paths = [p if isinstance(p, Dataset) else os.fspath(p) for p in datasets]
+    probe = WindowDataset(
+        paths, context_len=context_len, weights=weights, layout=layout, seed=train.seed
+    )
+    steps_per_epoch = train.steps_per_epoch or max(1, probe.num_windows // train.batch_size)
+    train = dataclasses.replace(train, steps_per_epoch=steps_per_epoch)
+    dataset = WindowDataset(
+        paths,
+        context_len=context_len,
+        weights=weights,
+        layout=probe.layout,
+        seed=train.seed,
+        rank=rank,
+        world_size=world_size,
+        epoch_size=train.epochs * steps_per_epoch * train.batch_size,
+        verify=False,
+    )
+    return dataset, train, probe.num_windows
+
+
+# -- command line --------------------------------------------------------------------------
+
+# Flags whose names predate the generated ones; every other field is --<field-name>.
+_FLAG_NAMES = {"out_dir": ("--out", "--out-dir")}
+_FLAG_HELP = {
+    "out_dir": "output folder (checkpoints, logs)",
+    "steps_per_epoch": "default: windows // batch size",
+    "batch_size": "global batch over all ranks",
+    "precision": "auto: bf16 where the hardware has it",
+    "num_workers": "DataLoader workers",
+    "threads": "torch threads per process (default: torch's)",
+    "checkpoint_every": "steps between resume checkpoints",
+}
+_FLAG_CHOICES = {"precision": PRECISIONS}
+
+
+def add_train_arguments(parser, defaults: TrainConfig | None = None) -> None:
+    """One flag per :class:`TrainConfig` field (``--lr``, ``--batch-size``, ``--warmup-frac``,
+    ...; ``--out`` for ``out_dir``, required), defaulting to ``defaults``, plus ``--resume``."""
+    defaults = defaults or TrainConfig()
+    group = parser.add_argument_group("training")
+    hints = typing.get_type_hints(TrainConfig)
+    for f in dataclasses.fields(TrainConfig):
+        names = _FLAG_NAMES.get(f.name, ("--" + f.name.replace("_", "-"),))
+        kind = _flag_type(hints[f.name])
+        kwargs: dict[str, Any] = {"dest": f.name, "help": _FLAG_HELP.get(f.name)}
+        if f.name == "out_dir":
+            kwargs["required"] = True
+        else:
+            kwargs["default"] = getattr(defaults, f.name)
+            if kwargs["default"] is not None:  # a None default is explained by the help
+                shown = "default: %(default)s"
+                kwargs["help"] = f"{kwargs['help']} ({shown})" if kwargs["help"] else shown
+        if kind is bool:
+            kwargs["action"] = argparse.BooleanOptionalAction
+        else:
+            kwargs.update(type=kind, choices=_FLAG_CHOICES.get(f.name))
+        group.add_argument(*names, **kwargs)
+    group.add_argument("--resume", action="store_true", help="continue from OUT/resume exactly")
+
+
+def _flag_type(hint: Any) -> type:
+    """The scalar type of a field's annotation (``int | None`` -> int)."""
+    args = [a for a in typing.get_args(hint) if a is not type(None)]
+    return args[0] if args else hint
+
+
+def train_config_from_args(args: argparse.Namespace) -> TrainConfig:
+    """The :class:`TrainConfig` that :func:`add_train_arguments`' flags describe."""
+    return TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)})
+
+
+def add_model_arguments(parser, preset: str = "paper") -> None:
+    """``--preset``, ``--model FIELD=VALUE`` and ``--context-len``: the model a run builds."""
+    parser.add_argument("--preset", default=preset, help="model preset: paper, small or tiny")
+    add_override_argument(parser, "--model", "a model config field", "dropout=0.0")
+    parser.add_argument("--context-len", type=int, default=30, help="steps per window (L)")
+
+
+def add_override_argument(parser, flag: str, what: str, example: str) -> None:
+    """A repeatable ``FLAG FIELD=VALUE`` that overrides ``what``; read it with
+    :func:`parse_overrides`."""
+    parser.add_argument(
+        flag,
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help=f"override {what} (JSON value), e.g. {flag} {example}",
+    )
+
+
+def add_dataset_arguments(parser) -> None:
+    """The datasets of a (multi-task) pretraining run and their mixture weights."""
+    parser.add_argument("datasets", nargs="+", help="dataset folders (from `smart-agents collect`)")
+    parser.add_argument(
+        "--weights", default=None, help="mixture weights: 'paper' or comma-separated numbers"
+    )
+
+
+def parse_weights(value: str | None) -> str | list[float] | None:
+    """The ``--weights`` flag: None, ``paper`` or comma-separated numbers."""
+    if value in (None, "paper"):
+        return value
+    return [float(w) for w in value.split(",")]
+
+
+def parse_overrides(items: list[str], flag: str) -> dict[str, Any]:
+    """``FIELD=VALUE`` flags as a dict; values are JSON where they parse, else strings."""
+    out = {}
+    for item in items:
+        if "=" not in item:
+            raise SystemExit(f"{flag} expects FIELD=VALUE, got {item!r}")
+        key, value = item.split("=", 1)
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
+
+
+def command_line() -> str:
+    """This process's ``smart-agents ...`` command, for model cards."""
+    return "smart-agents " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+
+
+def run_to_checkpoint(fit: Callable[[], Path]) -> int:
+    """Run a training recipe from the command line: print its checkpoint, or, stopped by a
+    signal, say how to resume and exit 130."""
+    try:
+        last = fit()
+    except KeyboardInterrupt as exc:
+        print(exc)
+        return 130
+    print(f"checkpoint: {last}")
+    return 0

@@ -16,7 +16,7 @@ import torch
 from data_helpers import write_synthetic
 
 from smart_agents.checkpoint import load_checkpoint
-from smart_agents.model import ControlTransformer, ControlTransformerConfig
+from smart_agents.model import ControlTransformer, ControlTransformerConfig, causal_mask
 from smart_agents.objectives import ObjectiveConfig, PretrainObjective
 from smart_agents.pretrain import PretrainConfig, pretrain
 from smart_agents.train import TrainConfig, make_schedule, param_groups
@@ -63,6 +63,18 @@ def _common(datasets, out, steps=30, extra=()):
         "1",
         *extra,
     ]
+
+
+def _tiny_train(out: Path, epochs: int = 2, steps_per_epoch: int = 3) -> TrainConfig:
+    return TrainConfig(
+        out_dir=str(out),
+        epochs=epochs,
+        steps_per_epoch=steps_per_epoch,
+        batch_size=4,
+        num_workers=0,
+        precision="fp32",
+        log_every=1,
+    )
 
 
 def _losses(out: Path) -> list[dict[str, str]]:
@@ -115,18 +127,7 @@ def test_schedule_warms_up_then_decays_by_cosine():
 
 def test_pretrain_writes_a_loadable_checkpoint_and_moves_the_momentum_encoder(datasets, tmp_path):
     cfg = PretrainConfig(
-        datasets=datasets,
-        model_preset="tiny",
-        context_len=6,
-        train=TrainConfig(
-            out_dir=str(tmp_path),
-            epochs=2,
-            steps_per_epoch=3,
-            batch_size=4,
-            num_workers=0,
-            precision="fp32",
-            log_every=1,
-        ),
+        datasets=datasets, model_preset="tiny", context_len=6, train=_tiny_train(tmp_path)
     )
     last = pretrain(cfg)
     model, meta = load_checkpoint(last)
@@ -244,3 +245,94 @@ def test_two_torchrun_processes_match_one_with_the_doubled_batch(tmp_path):
 def test_objective_without_momentum_encoder_needs_none():
     objective = PretrainObjective(ObjectiveConfig(forward=False), total_epochs=1, context_len=6)
     assert objective.log_values(0.0) == {"k": 6.0, "k_obs": 3.0}
+
+
+def test_every_train_config_field_is_a_flag():
+    import argparse
+    import dataclasses
+
+    from smart_agents.train import add_train_arguments, train_config_from_args
+
+    parser = argparse.ArgumentParser()
+    add_train_arguments(parser, TrainConfig(epochs=20))
+    defaults = train_config_from_args(parser.parse_args(["--out", "o"]))
+    assert defaults == TrainConfig(out_dir="o", epochs=20)
+    changed = {
+        "out_dir": "runs/x",
+        "epochs": 3,
+        "steps_per_epoch": 7,
+        "batch_size": 8,
+        "lr": 1e-3,
+        "beta1": 0.8,
+        "beta2": 0.9,
+        "weight_decay": 0.0,
+        "warmup_frac": 0.2,
+        "warmup_start_factor": 0.5,
+        "min_lr_frac": 0.3,
+        "grad_clip": 2.0,
+        "precision": "fp32",
+        "seed": 4,
+        "num_workers": 0,
+        "device": "cpu",
+        "threads": 1,
+        "log_every": 2,
+        "checkpoint_every": 9,
+        "momentum_tau": 0.01,
+    }
+    assert set(changed) == {f.name for f in dataclasses.fields(TrainConfig)}
+    argv = ["--out" if k == "out_dir" else "--" + k.replace("_", "-") for k in changed]
+    argv = [x for flag, value in zip(argv, changed.values()) for x in (flag, str(value))]
+    assert train_config_from_args(parser.parse_args(argv)) == TrainConfig(**changed)
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--out", "o", "--precision", "fp16"])
+
+
+def test_the_momentum_tau_has_one_source():
+    from smart_agents.objectives import MOMENTUM_TAU
+
+    assert TrainConfig().momentum_tau == MOMENTUM_TAU
+
+
+class _FrameMSE:
+    """A made-up pretraining objective: predict each frame's embedding from its own token."""
+
+    uses_momentum_encoder = False
+
+    def __init__(self, options, train, model_config):
+        self.context_len = model_config.context_len
+
+    def __call__(self, model, batch, progress, target_encoder=None, generator=None):
+        obs_emb = model.encode_observations(batch["obs"])
+        assert obs_emb.shape[1] == self.context_len  # windows are cut to the model's length
+        act_emb = model.encode_actions(batch["actions"])
+        tokens = model.embed_tokens(obs_emb, act_emb, batch["timestep"])
+        hidden = model.transformer(tokens, causal_mask(self.context_len, tokens.device))
+        loss = (hidden[:, 0::2] - obs_emb.detach()).square().mean()
+        return {"frame": loss, "loss": loss}
+
+    def log_values(self, progress):
+        return {}
+
+    def to_dict(self):
+        return {"kind": "frame-mse"}
+
+
+def test_a_registered_method_pretrains_through_the_one_recipe(datasets, tmp_path):
+    from smart_agents.pretrain import get_method, register_method
+
+    register_method("frame_mse", _FrameMSE, title="Frame MSE")
+    assert get_method("frame_mse").objective is _FrameMSE
+    with pytest.raises(ValueError, match="unknown pretraining method 'nope'.*frame_mse"):
+        get_method("nope")
+    cfg = PretrainConfig(
+        datasets=datasets,
+        method="frame_mse",
+        model_preset="tiny",
+        model_overrides={"context_len": 5},  # the model's length wins over context_len
+        context_len=30,
+        train=_tiny_train(tmp_path, epochs=1, steps_per_epoch=2),
+    )
+    model, meta = load_checkpoint(pretrain(cfg))
+    assert model.config.context_len == 5 and meta.training["kind"] == "frame_mse-pretrain"
+    assert [r["frame"] != "" for r in _losses(tmp_path)] == [True, True]
+    assert (tmp_path / "last" / "README.md").read_text().count("# Frame MSE") == 1

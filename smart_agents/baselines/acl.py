@@ -42,15 +42,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from smart_agents.baselines.common import dataset_facts, open_windows
-from smart_agents.checkpoint import CheckpointMeta
-from smart_agents.model import (
-    ControlTransformer,
-    ControlTransformerConfig,
-    dataclass_from_dict,
-    noncausal_mask,
-)
-from smart_agents.train import TrainConfig, Trainer
+from smart_agents.model import ControlTransformer, dataclass_from_dict, noncausal_mask
+from smart_agents.pretrain import pretrain_with, register_method
+from smart_agents.train import TrainConfig
 
 
 @dataclass
@@ -208,7 +202,15 @@ class ACLObjective:
 
 
 # --------------------------------------------------------------------------------------------
-# Pretraining
+# Pretraining: SMART's recipe with this objective
+
+
+register_method(
+    "acl",
+    lambda options, train, model: ACLObjective(options),
+    options=ACLConfig,
+    title="ACL-pretrained Control Transformer (baseline)",
+)
 
 
 def pretrain_acl(
@@ -216,63 +218,18 @@ def pretrain_acl(
     acl: ACLConfig | None = None,
     train: TrainConfig | None = None,
     model_preset: str = "paper",
-    model_overrides: dict[str, Any] | None = None,
-    weights: str | Sequence[float] | None = None,
-    context_len: int = 30,
-    resume: bool = False,
-    command: str | None = None,
+    **config: Any,
 ) -> Path:
     """Pretrain a Control Transformer with ACL on the multi-task mixture; returns ``last/``.
 
-    The same data, model and training configuration as SMART pretraining. The checkpoint's
+    SMART's recipe with the ACL objective (:func:`smart_agents.pretrain.pretrain_with`, whose
+    keywords ``config`` passes on): the same data, model and training. The checkpoint's
     ``objectives`` field is null (it holds SMART's ObjectiveConfig); the ACL settings are in
     ``training.acl``.
     """
-    from smart_agents.pretrain import model_card
-
-    acl = acl or ACLConfig()
-    train = train or TrainConfig()
-    dataset, train, windows = open_windows(datasets, context_len, train, weights)
-    facts = dataset_facts(dataset)
-    cfg = ControlTransformerConfig.preset(
-        model_preset,
-        **{
-            "context_len": context_len,
-            "image_size": dataset.image_size,
-            "action_dim": dataset.layout.dim,
-            "max_timestep": facts["max_timestep"],
-            **(model_overrides or {}),
-        },
+    return pretrain_with(
+        "acl", datasets, objectives=acl, train=train, model_preset=model_preset, **config
     )
-    torch.manual_seed(train.seed)  # the initial weights are part of what the seed fixes
-    model = ControlTransformer(cfg)
-    meta = CheckpointMeta(
-        model=cfg,
-        action_layout=dataset.layout,
-        tasks=dataset.task_names,
-        render=facts["render"],
-        action_repeat=facts["action_repeat"],
-        objectives=None,
-        training={
-            "kind": "acl-pretrain",
-            "acl": acl.to_dict(),
-            "datasets": [os.fspath(p) for p in datasets],
-            "dataset_windows": windows,
-            "weights": weights if isinstance(weights, (str, type(None))) else list(weights),
-            "model_preset": model_preset,
-            "seed": train.seed,
-            "lr": train.lr,
-        },
-    )
-    trainer = Trainer(
-        model,
-        ACLObjective(acl),
-        dataset,
-        train,
-        meta,
-        card=lambda m: model_card(m, "ACL-pretrained Control Transformer (baseline)", command),
-    )
-    return trainer.fit(resume=resume)
 
 
 __all__ = [

@@ -13,42 +13,24 @@ ACL checkpoint finetunes with ``smart-agents finetune`` like any Control Transfo
 
 from __future__ import annotations
 
-import shlex
-import sys
 from pathlib import Path
 
-from smart_agents.train import TrainConfig
-
-DOWNSTREAM_EPOCHS = 20  # the paper's downstream epochs
-
-
-def _command() -> str:
-    return "smart-agents " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-
-
-def _model_flags(p) -> None:
-    p.add_argument("--preset", default="paper", help="model preset: paper, small or tiny")
-    p.add_argument(
-        "--model",
-        action="append",
-        default=[],
-        metavar="FIELD=VALUE",
-        help="override a model config field (JSON value), e.g. --model dropout=0.0",
-    )
-    p.add_argument("--context-len", type=int, default=30)
-
-
-def _pretrain_flags(p) -> None:
-    p.add_argument("datasets", nargs="+", help="dataset folders (from `smart-agents collect`)")
-    _model_flags(p)
-    p.add_argument(
-        "--weights", default=None, help="mixture weights: 'paper' or comma-separated numbers"
-    )
+from smart_agents.train import (
+    TrainConfig,
+    add_dataset_arguments,
+    add_model_arguments,
+    add_override_argument,
+    add_train_arguments,
+    command_line,
+    parse_overrides,
+    run_to_checkpoint,
+    train_config_from_args,
+)
 
 
 def add_baseline(subparsers) -> None:
     """Register ``smart-agents baseline {dt-pretrain,dt-finetune,acl-pretrain,sb3,evaluate,table}``."""
-    from smart_agents.pretrain import add_train_arguments
+    from smart_agents.finetune import DOWNSTREAM_EPOCHS
 
     p = subparsers.add_parser(
         "baseline",
@@ -61,7 +43,8 @@ def add_baseline(subparsers) -> None:
         "dt-pretrain",
         help="pretrain a Decision Transformer (RTG tokens, action loss) on offline datasets",
     )
-    _pretrain_flags(dt)
+    add_dataset_arguments(dt)
+    add_model_arguments(dt)
     add_train_arguments(dt, TrainConfig())
     dt.set_defaults(func=cmd_dt_pretrain)
 
@@ -70,7 +53,7 @@ def add_baseline(subparsers) -> None:
     src = ft.add_mutually_exclusive_group(required=True)
     src.add_argument("--checkpoint", help="a DT checkpoint folder (from dt-pretrain)")
     src.add_argument("--scratch", action="store_true", help="a randomly initialised DT")
-    _model_flags(ft)
+    add_model_arguments(ft)
     ft.add_argument(
         "--eval-episodes", type=int, default=0, help="evaluate after each epoch (keeps best/)"
     )
@@ -82,19 +65,14 @@ def add_baseline(subparsers) -> None:
         "acl-pretrain",
         help="pretrain a Control Transformer with ACL (BERT-style masking, contrastive loss)",
     )
-    _pretrain_flags(acl)
+    add_dataset_arguments(acl)
+    add_model_arguments(acl)
     from smart_agents.baselines.acl import ACLConfig
 
     defaults = ACLConfig()
     acl.add_argument("--mask-fraction", type=float, default=defaults.mask_fraction)
     acl.add_argument("--temperature", type=float, default=defaults.temperature)
-    acl.add_argument(
-        "--acl",
-        action="append",
-        default=[],
-        metavar="FIELD=VALUE",
-        help="override an ACLConfig field, e.g. --acl mask_token_prob=1.0",
-    )
+    add_override_argument(acl, "--acl", "an ACLConfig field", "mask_token_prob=1.0")
     add_train_arguments(acl, TrainConfig())
     acl.set_defaults(func=cmd_acl_pretrain)
 
@@ -113,13 +91,7 @@ def add_baseline(subparsers) -> None:
     sb3.add_argument("--image-size", type=int, default=84)
     sb3.add_argument("--preset", choices=("fast", "standard"), default="fast")
     sb3.add_argument("--buffer-size", type=int, default=None, help="SAC; default: --steps")
-    sb3.add_argument(
-        "--algo-kwarg",
-        action="append",
-        default=[],
-        metavar="FIELD=VALUE",
-        help="override an SB3 constructor argument (JSON value), e.g. --algo-kwarg batch_size=64",
-    )
+    add_override_argument(sb3, "--algo-kwarg", "an SB3 constructor argument", "batch_size=64")
     sb3.add_argument("--device", default="auto")
     sb3.add_argument("--eval-episodes", type=int, default=50, help="0 skips the evaluation")
     sb3.add_argument("--eval-envs", type=int, default=2)
@@ -152,57 +124,38 @@ def add_baseline(subparsers) -> None:
 # -- commands ----------------------------------------------------------------------------
 
 
-def _run(fn, *args, **kwargs) -> int:
-    try:
-        last = fn(*args, **kwargs)
-    except KeyboardInterrupt as exc:
-        print(exc)
-        return 130
-    print(f"checkpoint: {last}")
-    return 0
+def _pretrain(args, method: str, options=None) -> int:
+    from smart_agents.pretrain import pretrain, pretrain_config_from_args
+
+    cfg = pretrain_config_from_args(args, method, options)
+    return run_to_checkpoint(lambda: pretrain(cfg, resume=args.resume, command=command_line()))
 
 
 def cmd_dt_pretrain(args) -> int:
-    from smart_agents.baselines.common import parse_weights
-    from smart_agents.baselines.dt import pretrain_dt
-    from smart_agents.pretrain import parse_overrides, train_config_from_args
-
-    return _run(
-        pretrain_dt,
-        args.datasets,
-        train=train_config_from_args(args),
-        model_preset=args.preset,
-        model_overrides=parse_overrides(args.model, "--model"),
-        weights=parse_weights(args.weights),
-        context_len=args.context_len,
-        resume=args.resume,
-        command=_command(),
-    )
+    return _pretrain(args, "dt")
 
 
 def cmd_dt_finetune(args) -> int:
     from smart_agents.baselines.dt import finetune_dt
-    from smart_agents.pretrain import parse_overrides, train_config_from_args
 
-    return _run(
-        finetune_dt,
-        None if args.scratch else args.checkpoint,
-        args.dataset,
-        train_config_from_args(args),
-        eval_episodes=args.eval_episodes,
-        eval_envs=args.eval_envs,
-        model_preset=args.preset,
-        model_overrides=parse_overrides(args.model, "--model"),
-        context_len=args.context_len,
-        resume=args.resume,
-        command=_command(),
+    return run_to_checkpoint(
+        lambda: finetune_dt(
+            None if args.scratch else args.checkpoint,
+            args.dataset,
+            train_config_from_args(args),
+            eval_episodes=args.eval_episodes,
+            eval_envs=args.eval_envs,
+            model_preset=args.preset,
+            model_overrides=parse_overrides(args.model, "--model"),
+            context_len=args.context_len,
+            resume=args.resume,
+            command=command_line(),
+        )
     )
 
 
 def cmd_acl_pretrain(args) -> int:
-    from smart_agents.baselines.acl import ACLConfig, pretrain_acl
-    from smart_agents.baselines.common import parse_weights
-    from smart_agents.pretrain import parse_overrides, train_config_from_args
+    from smart_agents.baselines.acl import ACLConfig
 
     acl = ACLConfig.from_dict(
         {
@@ -212,18 +165,7 @@ def cmd_acl_pretrain(args) -> int:
             **parse_overrides(args.acl, "--acl"),
         }
     )
-    return _run(
-        pretrain_acl,
-        args.datasets,
-        acl=acl,
-        train=train_config_from_args(args),
-        model_preset=args.preset,
-        model_overrides=parse_overrides(args.model, "--model"),
-        weights=parse_weights(args.weights),
-        context_len=args.context_len,
-        resume=args.resume,
-        command=_command(),
-    )
+    return _pretrain(args, "acl", acl)
 
 
 def cmd_sb3(args) -> int:
@@ -233,7 +175,6 @@ def cmd_sb3(args) -> int:
         steps_in_dataset,
         train_sb3,
     )
-    from smart_agents.pretrain import parse_overrides
 
     steps = args.steps if args.steps is not None else steps_in_dataset(args.dataset)
     train_sb3(

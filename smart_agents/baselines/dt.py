@@ -9,7 +9,8 @@ tokenizers and the GPT blocks are the Control Transformer's; like it, every toke
 embedding of its slot and one of the window's start step. Under the causal mask a_t is predicted
 from the output at o_t, which sees R_1, o_1, a_1, ..., R_t, o_t and not a_t; the loss is the
 action MSE on the valid dims. Pretraining and finetuning use the same objective, with the
-downstream task's own data for the latter.
+downstream task's own data for the latter; pretraining is SMART's recipe
+(:func:`smart_agents.pretrain.pretrain`, method ``"dt"``).
 
 At evaluation each episode starts from a target return (the task's expert score, as in the
 paper and in DT) and every observed reward is subtracted from it: :class:`DTPolicy` has the same
@@ -17,33 +18,32 @@ paper and in DT) and every observed reward is subtracted from it: :class:`DTPoli
 :func:`smart_agents.evaluate.evaluate` runs it unchanged.
 
 Checkpoints are folders like the Control Transformer's (``config.json`` + ``model.safetensors``
-+ ``README.md``) with their own format name, ``smart-agents/decision-transformer``.
++ ``README.md``, :class:`DTCheckpointMeta`) with their own format name,
+``smart-agents/decision-transformer``.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
 from gymnasium import spaces
 from torch import Tensor, nn
 
-from smart_agents.baselines.common import dataset_facts, open_windows
 from smart_agents.catalog import TaskSpec, get_task
 from smart_agents.checkpoint import (
-    CheckpointError,
-    load_weights_into,
-    parse_config_fields,
-    read_config_json,
-    write_checkpoint_files,
+    CheckpointMeta,
+    load_checkpoint,
+    model_card,
+    read_meta,
+    save_checkpoint,
 )
 from smart_agents.data.action_space import ActionSpaceError, ActionSpaceLayout
 from smart_agents.model import (
@@ -53,15 +53,21 @@ from smart_agents.model import (
     ControlTransformerConfig,
     ObservationTokenizer,
     _init_weights,
-    conv_output_size,
     dataclass_from_dict,
 )
 from smart_agents.objectives import action_mse
-from smart_agents.train import TrainConfig, Trainer
+from smart_agents.pretrain import pretrain_with, register_method
+from smart_agents.train import (
+    TrainConfig,
+    Trainer,
+    dataset_facts,
+    model_config_for,
+    open_datasets,
+    open_windows,
+)
 
 FORMAT = "smart-agents/decision-transformer"
 FORMAT_VERSION = 1
-CONFIG_NAME, WEIGHTS_NAME, CARD_NAME = "config.json", "model.safetensors", "README.md"
 TOKENS_PER_STEP = 3  # (R_t, o_t, a_t)
 ACTION_LOW, ACTION_HIGH = -1.0, 1.0  # every catalog env acts in Box(-1, 1)
 Evaluator = Callable[[nn.Module, int], dict[str, float]]
@@ -71,41 +77,32 @@ Evaluator = Callable[[nn.Module, int], dict[str, float]]
 # Configuration
 
 
+_PAPER = ControlTransformerConfig()  # the paper's Control Transformer: DT's default sizes
+
+
 @dataclass
 class DecisionTransformerConfig:
     """Architecture of the Decision Transformer; sizes default to the paper's Control Transformer."""
 
-    d_model: int = 256
-    n_layer: int = 8
-    n_head: int = 8
-    context_len: int = 30  # L: steps per window, 3L tokens
-    dropout: float = 0.1
-    image_size: int = 84
-    in_channels: int = 3
-    action_dim: int = 17
-    max_timestep: int = 250  # episode length in agent steps: sizes the start-step table
-    rtg_scale: float = 1000.0  # return-to-go is divided by this before its Linear embedding
+    d_model: int = _PAPER.d_model
+    n_layer: int = _PAPER.n_layer
+    n_head: int = _PAPER.n_head
+    context_len: int = _PAPER.context_len  # L: steps per window, 3L tokens
+    dropout: float = _PAPER.dropout
+    image_size: int = _PAPER.image_size
+    in_channels: int = _PAPER.in_channels
+    action_dim: int = _PAPER.action_dim
+    max_timestep: int = _PAPER.max_timestep  # episode length: sizes the start-step table
+    rtg_scale: float = _PAPER.rtg_scale  # return-to-go is divided by this before its Linear
 
     def __post_init__(self) -> None:
-        for name in ("d_model", "n_layer", "n_head", "context_len", "in_channels", "action_dim"):
-            if getattr(self, name) < 1:
-                raise ValueError(
-                    f"DecisionTransformerConfig.{name} must be >= 1, got {getattr(self, name)}"
-                )
-        if self.max_timestep < 0:
-            raise ValueError(f"max_timestep must be >= 0, got {self.max_timestep}")
-        if self.d_model % self.n_head:
+        # Every field is also a Control Transformer field, with the same rules: check them there.
+        try:
+            ControlTransformerConfig(**dataclasses.asdict(self))
+        except ValueError as exc:
             raise ValueError(
-                f"d_model ({self.d_model}) must be divisible by n_head ({self.n_head})"
-            )
-        if not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
-        if conv_output_size(self.image_size) < 1:
-            raise ValueError(
-                f"image_size {self.image_size} is too small for the frame encoder (min 36)"
-            )
-        if not self.rtg_scale > 0:
-            raise ValueError(f"rtg_scale must be > 0, got {self.rtg_scale}")
+                str(exc).replace("ControlTransformerConfig", type(self).__name__)
+            ) from None
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -276,104 +273,44 @@ class DTObjective:
 
 
 @dataclass
-class DTCheckpointMeta:
-    """The contents of a Decision Transformer checkpoint's ``config.json`` besides the weights."""
+class DTCheckpointMeta(CheckpointMeta):
+    """A Decision Transformer checkpoint's ``config.json``: the Control Transformer's fields,
+    with its own format name and model."""
+
+    FORMAT: ClassVar[str] = FORMAT
+    FORMAT_VERSION: ClassVar[int] = FORMAT_VERSION
+    CONFIG: ClassVar[type] = DecisionTransformerConfig
+    MODEL: ClassVar[type[nn.Module]] = DecisionTransformer
+    POLICY: ClassVar[tuple[str, str]] = ("smart_agents.baselines.dt", "DTPolicy")
+    CARD_TAGS: ClassVar[tuple[str, ...]] = ("decision-transformer", "smart-baseline")
+    CARD_SUMMARY: ClassVar[str] = (
+        "A Decision Transformer (the DT baseline of SMART, ICLR 2023) for pixel-based\n"
+        "DeepMind Control tasks: return-to-go, frame and action tokens per step."
+    )
 
     model: DecisionTransformerConfig
-    action_layout: ActionSpaceLayout
-    tasks: list[str]
-    render: dict[str, Any] = field(
-        default_factory=lambda: {"image_size": 84, "camera_id": 0, "preset": "fast"}
-    )
-    action_repeat: int = 4
-    training: dict[str, Any] = field(default_factory=dict)
 
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "format": FORMAT,
-            "format_version": FORMAT_VERSION,
-            "model": self.model.to_dict(),
-            "action_layout": self.action_layout.to_dict(),
-            "tasks": list(self.tasks),
-            "render": dict(self.render),
-            "action_repeat": self.action_repeat,
-            "training": self.training,
-        }
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any], source: str = CONFIG_NAME) -> DTCheckpointMeta:
-        model_cfg, layout = parse_config_fields(
-            d, source, FORMAT, FORMAT_VERSION, DecisionTransformerConfig
-        )
-        return cls(
-            model=model_cfg,
-            action_layout=layout,
-            tasks=list(d["tasks"]),
-            render=dict(d["render"]),
-            action_repeat=d["action_repeat"],
-            training=d.get("training") or {},
-        )
+    @property
+    def policy_kind(self) -> str:
+        return "return-conditioned (Decision Transformer)"
 
 
-def save_dt_checkpoint(
-    directory: str | os.PathLike,
-    model: DecisionTransformer,
-    meta: DTCheckpointMeta,
-    card: str | None = None,
-) -> Path:
-    """Write ``config.json``, ``model.safetensors`` and (if given) ``README.md`` atomically."""
-    if meta.model != model.config:
-        raise CheckpointError("meta.model differs from the model's own config")
-    return write_checkpoint_files(Path(directory), model, meta.to_dict(), card)
+# The format's own names for the shared checkpoint functions.
+save_dt_checkpoint = save_checkpoint
 
 
 def read_dt_meta(directory: str | os.PathLike) -> DTCheckpointMeta:
-    raw, source = read_config_json(directory)
-    return DTCheckpointMeta.from_dict(raw, source=source)
+    return read_meta(directory, DTCheckpointMeta)
 
 
 def load_dt_checkpoint(
     directory: str | os.PathLike, device: str | torch.device | None = None
 ) -> tuple[DecisionTransformer, DTCheckpointMeta]:
     """Rebuild the model of a DT checkpoint folder; strict about keys, shapes and fields."""
-    meta = read_dt_meta(directory)
-    model = load_weights_into(DecisionTransformer(meta.model), directory, device)
-    return model, meta
+    return load_checkpoint(directory, device, DTCheckpointMeta)
 
 
-def dt_model_card(meta: dict[str, Any], title: str, command: str | None = None) -> str:
-    """A README.md for a DT checkpoint folder."""
-    lines = [
-        "---",
-        "library_name: smart-agents",
-        "tags: [reinforcement-learning, decision-transformer, smart-baseline]",
-        "---",
-        f"# {title}",
-        "",
-        "A Decision Transformer (the DT baseline of SMART, ICLR 2023): `config.json` + "
-        "`model.safetensors`.",
-        "",
-        "```python",
-        "from smart_agents.baselines.dt import DTPolicy",
-        'policy = DTPolicy.from_pretrained("path/to/folder")',
-        "```",
-        "",
-        f"Tasks: {', '.join(meta['tasks'])}",
-        "",
-        f"Render: {meta['render']}, action repeat {meta['action_repeat']}",
-        "",
-    ]
-    if command:
-        lines += ["Made with:", "", "```", command, "```", ""]
-    lines += ["Training:", "", "```json", json.dumps(meta.get("training", {}), indent=2), "```", ""]
-    return "\n".join(lines)
-
-
-class DTTrainer(Trainer):
-    """The project's one training loop, writing Decision Transformer checkpoint folders."""
-
-    def write_checkpoint(self, folder: Path, meta: DTCheckpointMeta, card: str | None) -> Path:
-        return save_dt_checkpoint(folder, self.model, meta, card)
+DTTrainer = Trainer  # the one training loop writes every checkpoint format
 
 
 # --------------------------------------------------------------------------------------------
@@ -453,7 +390,7 @@ class DTPolicy:
     def save_pretrained(self, directory: str | os.PathLike) -> Path:
         meta = dataclasses.replace(self.meta, model=self.model.config)
         return save_dt_checkpoint(
-            directory, self.model, meta, dt_model_card(meta.to_dict(), Path(directory).name)
+            directory, self.model, meta, model_card(meta, Path(directory).name)
         )
 
     # -- what the policy acts in -------------------------------------------------------
@@ -737,61 +674,27 @@ def make_dt_evaluator(
 # Pretraining and finetuning
 
 
+register_method(
+    "dt",
+    lambda options, train, model: DTObjective(),
+    checkpoint=DTCheckpointMeta,
+    title="Decision Transformer (pretrained)",
+)
+
+
 def pretrain_dt(
     datasets: Sequence[str | os.PathLike],
     train: TrainConfig | None = None,
     model_preset: str = "paper",
-    model_overrides: dict[str, Any] | None = None,
-    weights: str | Sequence[float] | None = None,
-    context_len: int = 30,
-    resume: bool = False,
-    command: str | None = None,
+    **config: Any,
 ) -> Path:
     """Pretrain a Decision Transformer on the multi-task mixture; returns ``last/``.
 
-    The same data, mixture weights and training configuration as SMART pretraining; the
-    action space is the mixture's common padded one.
+    SMART's recipe with the DT objective and model (:func:`smart_agents.pretrain.pretrain_with`,
+    whose keywords ``config`` passes on): the same data, mixture weights and training
+    configuration; the action space is the mixture's common padded one.
     """
-    train = train or TrainConfig()
-    dataset, train, windows = open_windows(datasets, context_len, train, weights)
-    facts = dataset_facts(dataset)
-    cfg = DecisionTransformerConfig.preset(
-        model_preset,
-        **{
-            "context_len": context_len,
-            "image_size": dataset.image_size,
-            "action_dim": dataset.layout.dim,
-            "max_timestep": facts["max_timestep"],
-            **(model_overrides or {}),
-        },
-    )
-    torch.manual_seed(train.seed)
-    model = DecisionTransformer(cfg)
-    meta = DTCheckpointMeta(
-        model=cfg,
-        action_layout=dataset.layout,
-        tasks=dataset.task_names,
-        render=facts["render"],
-        action_repeat=facts["action_repeat"],
-        training={
-            "kind": "dt-pretrain",
-            "datasets": [os.fspath(p) for p in datasets],
-            "dataset_windows": windows,
-            "weights": weights if isinstance(weights, (str, type(None))) else list(weights),
-            "model_preset": model_preset,
-            "seed": train.seed,
-            "lr": train.lr,
-        },
-    )
-    trainer = DTTrainer(
-        model,
-        DTObjective(),
-        dataset,
-        train,
-        meta,
-        card=lambda m: dt_model_card(m, "Decision Transformer (pretrained)", command),
-    )
-    return trainer.fit(resume=resume)
+    return pretrain_with("dt", datasets, train=train, model_preset=model_preset, **config)
 
 
 def finetune_dt(
@@ -814,53 +717,46 @@ def finetune_dt(
     every weight; a new action space gets a fresh action tokenizer and head
     (:meth:`DecisionTransformer.reinit_action_space`). A checkpoint fixes the architecture and
     context length (``model_preset``, ``model_overrides`` and ``context_len`` are for
-    ``checkpoint=None``). ``eval_episodes > 0`` evaluates after
-    every epoch (unless ``evaluator`` is given) and keeps the best epoch in ``best/``. Returns
-    ``last/``.
+    ``checkpoint=None``). ``eval_episodes > 0`` evaluates after every epoch (unless
+    ``evaluator`` is given) and keeps the best epoch in ``best/``. Returns ``last/``.
     """
     train = train or TrainConfig()
-    from smart_agents.data.store import Dataset
-
-    task = Dataset(dataset, verify=False).task
+    (data,) = open_datasets([dataset])
+    spec = get_task(data.task)
     if checkpoint is not None:
         model, source = load_dt_checkpoint(checkpoint)
         try:
-            source.action_layout.slice(task)
+            source.action_layout.slice(spec.name)
             layout = source.action_layout
         except ActionSpaceError:
-            layout = ActionSpaceLayout.from_tasks([task])
+            layout = ActionSpaceLayout.from_tasks([spec.name])
             model.reinit_action_space(layout.dim)
-        context_len = model.config.context_len
+        facts = dataset_facts([data], layout)
+        if facts.render != source.render:
+            raise ValueError(
+                f"{dataset}: frames are rendered with {facts.render} but checkpoint {checkpoint} "
+                f"was trained on {source.render}; re-render the dataset with `smart-agents "
+                "datasets render`"
+            )
     else:
-        layout = ActionSpaceLayout.from_tasks([task])
-        model = None
-    windows, train, n_windows = open_windows([dataset], context_len, train, layout=layout)
-    facts = dataset_facts(windows)
-    if model is None:
-        cfg = DecisionTransformerConfig.preset(
+        facts = dataset_facts([data], ActionSpaceLayout.from_tasks([spec.name]))
+        cfg = model_config_for(
+            DecisionTransformerConfig,
             model_preset,
-            **{
-                "context_len": context_len,
-                "image_size": windows.image_size,
-                "action_dim": layout.dim,
-                "max_timestep": facts["max_timestep"],
-                **(model_overrides or {}),
-            },
+            facts,
+            **{"context_len": context_len, **(model_overrides or {})},
         )
         torch.manual_seed(train.seed)
         model = DecisionTransformer(cfg)
-    elif facts["render"] != source.render:
-        raise ValueError(
-            f"{dataset}: frames are rendered with {facts['render']} but checkpoint {checkpoint} "
-            f"was trained on {source.render}; re-render the dataset with `smart-agents datasets "
-            "render`"
-        )
+    windows, train, n_windows = open_windows(
+        [data], model.config.context_len, train, layout=facts.layout
+    )
     meta = DTCheckpointMeta(
         model=model.config,
-        action_layout=layout,
-        tasks=[task],
-        render=facts["render"],
-        action_repeat=facts["action_repeat"],
+        action_layout=facts.layout,
+        tasks=[spec.name],
+        render=facts.render,
+        action_repeat=facts.action_repeat,
         training={
             "kind": "dt-finetune",
             "checkpoint": None if checkpoint is None else os.fspath(checkpoint),
@@ -871,16 +767,16 @@ def finetune_dt(
         },
     )
     if evaluator is None and eval_episodes > 0:
-        evaluator = make_dt_evaluator(meta, task, eval_episodes, eval_envs, seed=train.seed)
+        evaluator = make_dt_evaluator(meta, spec.name, eval_episodes, eval_envs, seed=train.seed)
     title = "Decision Transformer (finetuned)" if checkpoint else "Decision Transformer (scratch)"
-    trainer = DTTrainer(
+    trainer = Trainer(
         model,
         DTObjective(),
         windows,
         train,
         meta,
         evaluator=evaluator,
-        card=lambda m: dt_model_card(m, title, command),
+        card=lambda m: model_card(m, title=title, command=command),
     )
     return trainer.fit(resume=resume)
 
@@ -892,7 +788,6 @@ __all__ = [
     "DTTrainer",
     "DecisionTransformer",
     "DecisionTransformerConfig",
-    "dt_model_card",
     "finetune_dt",
     "load_dt_checkpoint",
     "make_dt_evaluator",

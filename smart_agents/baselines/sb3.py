@@ -34,8 +34,6 @@ import numpy as np
 import stable_baselines3
 import torch
 from gymnasium import spaces
-from safetensors import SafetensorError
-from safetensors.torch import load_file
 from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
@@ -46,13 +44,20 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from tqdm.auto import tqdm
 
 from smart_agents.catalog import get_task
-from smart_agents.checkpoint import CheckpointError, load_state_dict_strict, write_checkpoint_files
+from smart_agents.checkpoint import (
+    COMMON_FIELDS,
+    CONFIG_NAME,
+    CheckpointError,
+    check_config_fields,
+    load_weights_into,
+    read_config_json,
+    write_checkpoint_files,
+)
 
 ALGOS = ("sac", "ppo")
 POLICY = "CnnPolicy"
 FORMAT = "smart-agents/sb3-policy"
 FORMAT_VERSION = 1
-CONFIG_NAME, WEIGHTS_NAME, CARD_NAME = "config.json", "model.safetensors", "README.md"
 POLICY_DIR = "policy"  # train_sb3 writes the policy folder here inside out_dir
 # Constructor arguments that are classes are stored by import path and imported back only from
 # these packages (and only module and optimizer classes), so a config.json cannot make the
@@ -260,34 +265,15 @@ class SB3PolicyMeta:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any], source: str = CONFIG_NAME) -> SB3PolicyMeta:
-        if d.get("format") != FORMAT:
-            raise CheckpointError(
-                f"{source}: field 'format' must be {FORMAT!r}, got {d.get('format')!r}"
-            )
-        if d.get("format_version") != FORMAT_VERSION:
-            raise CheckpointError(
-                f"{source}: field 'format_version' must be {FORMAT_VERSION}, "
-                f"got {d.get('format_version')!r}"
-            )
         expected = {
             "algo": str,
             "policy_class": str,
             "policy_kwargs": dict,
             "observation_space": dict,
             "action_space": dict,
-            "tasks": list,
-            "render": dict,
-            "action_repeat": int,
+            **COMMON_FIELDS,
         }
-        for name, kind in expected.items():
-            if name not in d:
-                raise CheckpointError(
-                    f"{source}: missing field {name!r} (expected {kind.__name__})"
-                )
-            if not isinstance(d[name], kind) or (kind is int and isinstance(d[name], bool)):
-                raise CheckpointError(
-                    f"{source}: field {name!r} must be {kind.__name__}, got {type(d[name]).__name__}"
-                )
+        check_config_fields(d, source, FORMAT, FORMAT_VERSION, expected)
         if d["algo"] not in ALGOS:
             raise CheckpointError(
                 f"{source}: field 'algo' must be one of {ALGOS}, got {d['algo']!r}"
@@ -296,11 +282,7 @@ class SB3PolicyMeta:
             missing = {"shape", "dtype", "low", "high"} - set(d[space])
             if missing:
                 raise CheckpointError(f"{source}: field {space!r} lacks {sorted(missing)}")
-        for key in ("image_size", "camera_id", "preset"):
-            if key not in d["render"]:
-                raise CheckpointError(f"{source}: missing field 'render.{key}'")
-        names = [n for n in expected]
-        return cls(**{n: d[n] for n in names}, training=d.get("training") or {})
+        return cls(**{n: d[n] for n in expected}, training=d.get("training") or {})
 
 
 def sb3_model_card(meta: SB3PolicyMeta, title: str) -> str:
@@ -366,36 +348,19 @@ def policy_meta(
 
 def load_sb3_policy(directory: str | os.PathLike, device: str | torch.device = "cpu") -> SB3Policy:
     """Rebuild a saved SB3 policy (strict about keys and shapes) for evaluation."""
-    folder = Path(directory)
-    path = folder / CONFIG_NAME
-    if not path.is_file():
-        raise CheckpointError(
-            f"{path}: not found (an SB3 policy folder holds {CONFIG_NAME} and {WEIGHTS_NAME})"
-        )
-    try:
-        raw = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise CheckpointError(f"{path}: not valid JSON ({exc})") from exc
-    meta = SB3PolicyMeta.from_dict(raw, source=str(path))
-    policy_cls = _decode({"__class__": meta.policy_class}, str(path))
+    raw, source = read_config_json(directory)
+    meta = SB3PolicyMeta.from_dict(raw, source=source)
+    policy_cls = _decode({"__class__": meta.policy_class}, source)
     if not issubclass(policy_cls, BasePolicy):
-        raise CheckpointError(f"{path}: policy_class {meta.policy_class!r} is not an SB3 policy")
-    kwargs = _decode(meta.policy_kwargs, str(path))
+        raise CheckpointError(f"{source}: policy_class {meta.policy_class!r} is not an SB3 policy")
+    kwargs = _decode(meta.policy_kwargs, source)
     policy = policy_cls(
         observation_space=_box_from_dict(meta.observation_space),
         action_space=_box_from_dict(meta.action_space),
         lr_schedule=lambda _progress: 0.0,
         **kwargs,
     )
-    weights = folder / WEIGHTS_NAME
-    if not weights.is_file():
-        raise CheckpointError(f"{weights}: not found")
-    try:
-        state = load_file(weights, device="cpu")
-    except (SafetensorError, OSError, ValueError) as exc:
-        raise CheckpointError(f"{weights}: not a readable safetensors file ({exc})") from exc
-    load_state_dict_strict(policy, state, str(weights))
-    policy = policy.to(device)
+    policy = load_weights_into(policy, directory, device)
     policy.set_training_mode(False)
     return SB3Policy(policy, meta, source=os.fspath(directory))
 
