@@ -27,13 +27,14 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from smart_agents.catalog import get_task
+from smart_agents.catalog import TaskSpec, get_task
 from smart_agents.files import atomic_write_json
 
 if TYPE_CHECKING:
+    from torch import nn
+
     from smart_agents.checkpoint import CheckpointMeta
-    from smart_agents.model import ControlTransformer
-    from smart_agents.policy import SMARTPolicy
+    from smart_agents.policy import PixelPolicy, Policy, PolicyMeta
 
 VECTORIZATIONS = ("async", "sync")
 VIDEO_FPS = 30
@@ -81,7 +82,7 @@ class EvalResult:
 
 
 def make_eval_envs(
-    meta: CheckpointMeta,
+    meta: PolicyMeta,
     task: str,
     num_envs: int = 2,
     vectorization: str = "async",
@@ -116,8 +117,8 @@ def make_eval_envs(
 
 
 def evaluate(
-    policy: SMARTPolicy,
-    task: str | None = None,
+    policy: Policy,
+    task: str | TaskSpec | None = None,
     n_episodes: int = 50,
     num_envs: int = 2,
     seed: int = 0,
@@ -127,9 +128,10 @@ def evaluate(
 ) -> EvalResult:
     """Run ``n_episodes`` episodes of ``task`` (default: the policy's task) and collect returns.
 
-    ``policy`` is a :class:`~smart_agents.policy.SMARTPolicy` or anything with its protocol:
-    ``task``, ``set_task``, ``meta`` (render settings, action repeat, tasks), ``source``,
-    ``check_env``, ``reset``, ``predict`` and ``observe_reward``.
+    ``policy`` is a :class:`~smart_agents.policy.SMARTPolicy` or anything with the
+    :class:`~smart_agents.policy.Policy` protocol: ``task``, ``set_task``, ``meta`` (render
+    settings, action repeat, tasks), ``source``, ``check_env``, ``reset``, ``predict`` and
+    ``observe_reward`` (a DT policy, the SB3 wrapper).
 
     ``video_path`` records episode 0 (``.mp4`` needs imageio-ffmpeg; without it a GIF is
     written beside it). ``max_episode_steps`` shortens episodes (quick checks only).
@@ -166,7 +168,7 @@ def evaluate(
     )
 
 
-def _rollouts(policy: SMARTPolicy, envs, n_episodes: int, seed: int, record: bool):
+def _rollouts(policy: Policy, envs, n_episodes: int, seed: int, record: bool):
     n = envs.num_envs
     episode = np.arange(n)  # episode index each env runs; -1 once there is none left for it
     next_episode = n
@@ -208,7 +210,7 @@ def _rollouts(policy: SMARTPolicy, envs, n_episodes: int, seed: int, record: boo
 
 def make_evaluator(
     meta: CheckpointMeta,
-    task: str,
+    task: str | TaskSpec,
     n_episodes: int = 10,
     num_envs: int = 2,
     seed: int = 0,
@@ -216,13 +218,17 @@ def make_evaluator(
     precision: str = "auto",
     target_return: float | None = None,
     max_episode_steps: int | None = None,
-) -> Callable[[ControlTransformer, int], dict[str, float]]:
-    """An evaluator for the trainer: ``(model, epoch) -> {"return_mean", "return_std", ...}``."""
+    policy_class: type[PixelPolicy] | None = None,
+) -> Callable[[nn.Module, int], dict[str, float]]:
+    """An evaluator for the trainer: ``(model, epoch) -> {"return_mean", "return_std", ...}``.
 
-    def evaluator(model: ControlTransformer, epoch: int) -> dict[str, float]:
+    ``policy_class`` acts with the model (default :class:`~smart_agents.policy.SMARTPolicy`).
+    """
+
+    def evaluator(model: nn.Module, epoch: int) -> dict[str, float]:
         from smart_agents.policy import SMARTPolicy
 
-        policy = SMARTPolicy(
+        policy = (policy_class or SMARTPolicy)(
             model,
             dataclasses.replace(meta, model=model.config),
             task=task,

@@ -1,18 +1,23 @@
-"""SMARTPolicy: a Control Transformer checkpoint acting in Gymnasium and Stable-Baselines3 loops.
+"""The acting layer: transformer checkpoints acting on pixels in Gymnasium and SB3 loops.
 
-``SMARTPolicy.from_pretrained(name_or_path)`` loads a checkpoint folder, a zoo name or a Hub repo
-(see :mod:`smart_agents.hub`); ``predict(observation, state, episode_start, deterministic)`` has
-Stable-Baselines3's signature and semantics, so ``evaluate_policy(policy, vec_env)`` works.
+:class:`PixelPolicy` owns everything a policy over windows of raw uint8 frames shares: loading
+(``from_pretrained`` takes a checkpoint folder, a zoo name or a Hub repo, see
+:mod:`smart_agents.hub`) and saving, the task it acts in, per-env context buffers and episode
+starts, the target return and reward feedback of return-conditioned policies, input checks, and
+``predict(observation, state, episode_start, deterministic)`` with Stable-Baselines3's signature
+and semantics, so ``evaluate_policy(policy, vec_env)`` works. :class:`SMARTPolicy` (here) and
+:class:`~smart_agents.baselines.dt.DTPolicy` implement only how they act: which tokens a step
+adds to the context and how the model reads an action from them. :class:`Policy` is what
+evaluation needs of any policy, the SB3 wrapper's included.
 
-Context. The policy keeps, per env, the last ``context_len`` (observation, executed action) pairs
-of the current episode and lays them out exactly as the training windows are laid out: at episode
-step t (0-based) the window holds the L' = min(t + 1, L) latest pairs
-``[o_s, a_s, ..., o_t, a_t]``, in position slots 0..2L'-1, with the timestep embedding of the
-window's start step s = t + 1 - L' added to every token; the action is read from h(o_t), which
-the causal mask keeps from seeing the a_t slot. Past step L the window slides by one whole
-(o, a) pair.
+Context. The policy keeps, per env, the last ``context_len`` steps of the current episode and
+lays them out exactly as the training windows are laid out: at episode step t (0-based) the
+window holds the L' = min(t + 1, L) latest steps ``s..t`` (SMART: ``[o_s, a_s, ..., o_t, a_t]``)
+in position slots from 0, with the timestep embedding of the window's start step
+s = t + 1 - L' added to every token; the action is read from h(o_t), which the causal mask
+keeps from seeing the a_t slot. Past step L the window slides by one whole step.
 
-Speed. Each new frame goes through the CNN once; its embedding and the executed action's
+Speed (SMART). Each new frame goes through the CNN once; its embedding and the executed action's
 embedding are cached per env, so a step costs one frame encoding plus one transformer pass over
 at most 2L - 1 tokens, for all envs in one batch. A key/value cache would be wrong here: once the
 window slides, every token gets a new start-step embedding and a new position slot, so every
@@ -38,6 +43,7 @@ With Stable-Baselines3, wrap the VecEnv so it forwards each step's rewards:
 
 from __future__ import annotations
 
+import abc
 import contextlib
 import copy
 import dataclasses
@@ -46,13 +52,13 @@ import math
 import os
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from gymnasium import spaces
-from torch import Tensor
+from torch import Tensor, nn
 
 from smart_agents import hub
 from smart_agents.catalog import TaskSpec, get_task
@@ -63,36 +69,128 @@ from smart_agents.model import ControlTransformer, causal_mask
 from smart_agents.precision import resolve_precision
 
 ACTION_LOW, ACTION_HIGH = -1.0, 1.0  # every catalog env acts in Box(-1, 1)
+P = TypeVar("P", bound="PixelPolicy")
 
 
-class SMARTPolicy:
-    """A Control Transformer with a policy head, acting on raw uint8 pixel observations.
+# --------------------------------------------------------------------------------------------
+# What evaluation needs of a policy
+
+
+class PolicyMeta(Protocol):
+    """The checkpoint facts evaluation makes its envs from."""
+
+    tasks: list[str]
+    render: dict[str, Any]  # image_size, camera_id, preset
+    action_repeat: int
+
+
+@runtime_checkable
+class Policy(Protocol):
+    """What :func:`smart_agents.evaluate.evaluate` drives: every :class:`PixelPolicy`, and the
+    Stable-Baselines3 wrapper (:class:`~smart_agents.baselines.sb3.SB3Policy`)."""
+
+    meta: PolicyMeta
+    source: str
+
+    @property
+    def task(self) -> str | None: ...
+
+    def set_task(self, task: str | TaskSpec) -> None: ...
+
+    def check_env(self, env: Any) -> None: ...
+
+    def reset(self) -> None: ...
+
+    def predict(
+        self,
+        observation: np.ndarray,
+        state: Any = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = True,
+    ) -> tuple[np.ndarray, Any]: ...
+
+    def observe_reward(self, reward: float | np.ndarray) -> None: ...
+
+
+def check_env_fits(
+    env: Any, observation_space: spaces.Box, action_space: spaces.Box, about: str
+) -> None:
+    """Raise unless ``env`` (a Gymnasium env or vector env, or an SB3 VecEnv) observes the
+    uint8 frames of ``observation_space`` (as (H, W, C) or (C, H, W)) and acts in
+    ``action_space``; ``about`` describes the policy in the messages."""
+    # Gymnasium vector envs describe one env as single_*; SB3 VecEnvs and envs as plain.
+    obs_space = getattr(env, "single_observation_space", None)
+    obs_space = env.observation_space if obs_space is None else obs_space
+    act_space = getattr(env, "single_action_space", None)
+    act_space = env.action_space if act_space is None else act_space
+    S, _, C = observation_space.shape
+    if not (
+        isinstance(obs_space, spaces.Box)
+        and obs_space.dtype == np.uint8
+        and obs_space.shape in ((S, S, C), (C, S, S))
+    ):
+        raise ValueError(
+            f"the env observes {obs_space}, this policy expects uint8 frames of shape "
+            f"({S}, {S}, {C}) or ({C}, {S}, {S}) ({about})"
+        )
+    if not isinstance(act_space, spaces.Box) or act_space.shape != action_space.shape:
+        raise ValueError(
+            f"the env acts in {act_space}, this policy in {action_space.shape[0]} dims ({about})"
+        )
+    if not (
+        np.all(act_space.low == action_space.low) and np.all(act_space.high == action_space.high)
+    ):
+        raise ValueError(
+            f"the env's action bounds are {act_space}, the policy's are {action_space}"
+        )
+
+
+# --------------------------------------------------------------------------------------------
+# The base class
+
+
+@dataclasses.dataclass(frozen=True)
+class Slots:
+    """Where one step goes in every env's window."""
+
+    rows: Tensor  # (n,) 0..n-1
+    pos: Tensor  # (n,) each env's slot for this step: its window length - 1
+    width: int  # the longest window in the batch, in steps
+    start: Tensor  # (n,) each window's start step, for its timestep embedding
+
+
+class PixelPolicy(abc.ABC):
+    """A transformer checkpoint acting on raw uint8 pixel observations; see the module docstring.
 
     Args:
-        model: the Control Transformer (kept as ``policy.model``, in fp32; it may be finetuned).
+        model: the network (kept as ``policy.model``, in fp32; it may be trained further).
         meta: its checkpoint metadata (``policy.meta``).
-        task: the catalog task to act in. Default: the checkpoint's only task, if it has one.
-            A multi-task checkpoint acts in the slice of its action layout for the task's domain;
-            a task outside the layout works only if its action dim equals the model's.
+        task: the catalog task to act in (a name, an env id or a :class:`TaskSpec`). Default:
+            the checkpoint's only task, if it has one. A multi-task checkpoint acts in the slice
+            of its action layout for the task's domain; a task outside the layout works only if
+            its action dim equals the model's.
         device: torch device (default CPU).
-        precision: ``"auto"`` (bf16 where the hardware has it), ``"bf16"`` or ``"fp32"``.
-        target_return: RTG checkpoints only: the return each episode starts from (default: the
-            task's expert score).
-        incremental: cache frame embeddings (default). ``False`` re-encodes the whole window
-            every step, as the official evaluation does (for reference and benchmarks).
+        precision: ``"auto"`` (bf16 where the hardware has it), ``"bf16"`` or ``"fp32"``;
+            default :attr:`default_precision`.
+        target_return: return-conditioned policies only: the return each episode starts from
+            (default: the task's expert score).
         source: where the checkpoint came from, for messages.
+
+    Subclasses implement :meth:`_allocate_context`, :meth:`_act` and :meth:`_record`.
     """
+
+    checkpoint: ClassVar[type[CheckpointMeta]] = CheckpointMeta  # the folders it loads
+    default_precision: ClassVar[str] = "auto"
 
     def __init__(
         self,
-        model: ControlTransformer,
+        model: nn.Module,
         meta: CheckpointMeta,
         *,
-        task: str | None = None,
+        task: str | TaskSpec | None = None,
         device: str | torch.device | None = None,
-        precision: str = "auto",
+        precision: str | None = None,
         target_return: float | None = None,
-        incremental: bool = True,
         source: str | None = None,
     ):
         cfg = model.config
@@ -110,14 +208,11 @@ class SMARTPolicy:
         self.model = model.to(self.device)
         self.meta = meta
         self.source = source or "<in-memory model>"
-        self.precision = resolve_precision(precision, self.device)
-        self.incremental = bool(incremental)
-        self._dtype = torch.bfloat16 if self.precision == "bf16" else torch.float32
-        self._inference: ControlTransformer | None = None
+        self.precision = resolve_precision(precision or self.default_precision, self.device)
+        self._inference: nn.Module | None = None
         self._inference_key: tuple | None = None
         self._tensors: list[Tensor] = []
         self._tensors_config: object = None
-        self._mask = causal_mask(cfg.context_len, self.device)
         self._task: TaskSpec | None = None
         self._slice = slice(0, cfg.action_dim)
         self._target_return: float | None = None
@@ -131,46 +226,65 @@ class SMARTPolicy:
             self.set_target_return(target_return)
         self.reset()
 
+    # -- how a policy acts: the subclasses' part -----------------------------------------
+
+    @abc.abstractmethod
+    def _allocate_context(self, n: int) -> tuple[Tensor, ...]:
+        """Allocate the per-step context buffers of ``n`` envs, each ``(n, context_len, ...)``
+        and zero-filled; return those that slide with the window."""
+
+    @abc.abstractmethod
+    def _act(self, model: nn.Module, frames: Tensor, slots: Slots) -> np.ndarray:
+        """Put each env's new frame (uint8 (n, C, H, W)) in its window at ``slots`` and return
+        the model's padded actions, ``(n, action_dim)`` float32, before clipping."""
+
+    @abc.abstractmethod
+    def _record(self, model: nn.Module, slots: Slots, executed: Tensor) -> None:
+        """Put the executed actions, ``(n, action_dim)`` padded with zeros, in the windows."""
+
+    @property
+    def conditions_on_return(self) -> bool:
+        """Whether the policy reads a return-to-go, and so must be told every reward."""
+        return False
+
+    def _check_can_act(self) -> None:
+        """Raise if the checkpoint cannot act at all (e.g. it has no policy head)."""
+        return None
+
+    def _repr_fields(self) -> dict[str, Any]:
+        return {}
+
     # -- loading and saving --------------------------------------------------------------
 
     @classmethod
     def from_pretrained(
-        cls,
+        cls: type[P],
         name_or_path: str | os.PathLike,
         *,
-        task: str | None = None,
-        device: str | torch.device | None = None,
-        precision: str = "auto",
-        target_return: float | None = None,
+        task: str | TaskSpec | None = None,
         local_files_only: bool = False,
         cache_dir: str | os.PathLike | None = None,
         revision: str | None = None,
         zoo_dir: str | os.PathLike | None = None,
-    ) -> SMARTPolicy:
+        **kwargs: Any,
+    ) -> P:
         """Load a local checkpoint folder, a zoo name or a Hugging Face Hub repo id.
 
+        ``kwargs`` are the constructor's (``device``, ``precision``, ``target_return``, ...).
+
         Loading is strict: a missing or unexpected weight, a shape mismatch or a malformed
-        ``config.json`` raises :class:`smart_agents.checkpoint.CheckpointError` naming it. A
-        checkpoint without a policy head (pretrained only) loads for finetuning; ``predict`` on it
-        raises.
+        ``config.json`` raises :class:`smart_agents.checkpoint.CheckpointError` naming it.
         """
+        name = os.fspath(name_or_path)
         folder = hub.resolve(
-            name_or_path,
+            name,
             local_files_only=local_files_only,
             cache_dir=cache_dir,
             revision=revision,
             zoo_dir=zoo_dir,
         )
-        model, meta = load_checkpoint(folder)
-        return cls(
-            model,
-            meta,
-            task=task,
-            device=device,
-            precision=precision,
-            target_return=target_return,
-            source=os.fspath(name_or_path),
-        )
+        model, meta = load_checkpoint(folder, meta_class=cls.checkpoint)
+        return cls(model, meta, task=task, source=name, **kwargs)
 
     def save_pretrained(
         self, directory: str | os.PathLike, *, model_card: str | None = None
@@ -219,10 +333,6 @@ class SMARTPolicy:
         return None if self._task is None else self._task.name
 
     @property
-    def policy_head(self) -> str | None:
-        return self.model.config.policy_head
-
-    @property
     def context_len(self) -> int:
         return self.model.config.context_len
 
@@ -238,12 +348,15 @@ class SMARTPolicy:
         dim = self._slice.stop - self._slice.start
         return spaces.Box(ACTION_LOW, ACTION_HIGH, (dim,), np.float32)
 
-    def set_task(self, task: str) -> None:
-        """Act in ``task`` (a catalog name or env id); clears every env's context."""
-        try:
-            spec = get_task(task)
-        except KeyError as exc:
-            raise ValueError(str(exc.args[0])) from exc
+    def set_task(self, task: str | TaskSpec) -> None:
+        """Act in ``task`` (a catalog name, an env id or a spec); clears every env's context."""
+        if isinstance(task, TaskSpec):
+            spec = task
+        else:
+            try:
+                spec = get_task(task)
+            except KeyError as exc:
+                raise ValueError(str(exc.args[0])) from exc
         layout, A = self.meta.action_layout, self.model.config.action_dim
         try:
             self._slice = layout.slice(spec.name)
@@ -279,7 +392,7 @@ class SMARTPolicy:
 
     @property
     def return_to_go(self) -> np.ndarray | None:
-        """Each env's current return-to-go (RTG checkpoints), or None before the first predict."""
+        """Each env's current return-to-go (RTG policies), or None before the first predict."""
         return None if self._num_envs is None else self._rtg.copy()
 
     @property
@@ -289,30 +402,9 @@ class SMARTPolicy:
 
     def check_env(self, env: Any) -> None:
         """Raise unless ``env`` (a Gymnasium env or vector env, or an SB3 VecEnv) fits this policy."""
-        # Gymnasium vector envs describe one env as single_*; SB3 VecEnvs and envs as plain.
-        obs_space = getattr(env, "single_observation_space", None)
-        obs_space = env.observation_space if obs_space is None else obs_space
-        act_space = getattr(env, "single_action_space", None)
-        act_space = env.action_space if act_space is None else act_space
-        c = self.model.config
-        S, C = c.image_size, c.in_channels
-        if not (
-            isinstance(obs_space, spaces.Box)
-            and obs_space.dtype == np.uint8
-            and obs_space.shape in ((S, S, C), (C, S, S))
-        ):
-            raise ValueError(
-                f"the env observes {obs_space}, this checkpoint expects uint8 frames of shape "
-                f"({S}, {S}, {C}) or ({C}, {S}, {S}) (render settings {self.meta.render})"
-            )
         self._require_task()
-        if not isinstance(act_space, spaces.Box) or act_space.shape != self.action_space.shape:
-            raise ValueError(
-                f"the env acts in {act_space}, this policy in {self.action_space.shape[0]} dims "
-                f"(task {self.task}, checkpoint {self.source})"
-            )
-        if not (np.all(act_space.low == ACTION_LOW) and np.all(act_space.high == ACTION_HIGH)):
-            raise ValueError(f"the env's action bounds are {act_space}, the policy's are [-1, 1]")
+        about = f"task {self.task}, checkpoint {self.source}, render settings {self.meta.render}"
+        check_env_fits(env, self.observation_space, self.action_space, about)
 
     # -- context -------------------------------------------------------------------------
 
@@ -321,25 +413,14 @@ class SMARTPolicy:
         self._num_envs = None
 
     def _allocate(self, n: int) -> None:
-        c, L = self.model.config, self.model.config.context_len
-        dev = self.device
         self._num_envs = n
-        self._len = np.zeros(n, dtype=np.int64)  # pairs in each env's window (0..L)
+        self._len = np.zeros(n, dtype=np.int64)  # steps in each env's window (0..L)
         self._step = np.full(n, -1, dtype=np.int64)  # episode step of each env's latest frame
         self._rtg = np.full(n, np.nan if self._target_return is None else self._target_return)
         self._awaiting_reward = np.zeros(n, dtype=bool)
         # Zero-filled: padded slots must hold finite values (attention weights of 0 times NaN
         # would still be NaN).
-        if self.incremental:
-            self._obs_tok = torch.zeros(n, L, c.d_model, dtype=self._dtype, device=dev)
-            self._act_tok = torch.zeros(n, L, c.d_model, dtype=self._dtype, device=dev)
-        else:
-            S = c.image_size
-            self._frames = torch.zeros(n, L, c.in_channels, S, S, dtype=torch.uint8, device=dev)
-            self._actions = torch.zeros(n, L, c.action_dim, dtype=torch.float32, device=dev)
-
-    def _buffers(self) -> tuple[Tensor, ...]:
-        return (self._obs_tok, self._act_tok) if self.incremental else (self._frames, self._actions)
+        self._context = self._allocate_context(n)
 
     def _clear(self, envs: np.ndarray) -> None:
         self._len[envs] = 0
@@ -347,12 +428,31 @@ class SMARTPolicy:
         self._rtg[envs] = np.nan if self._target_return is None else self._target_return
         self._awaiting_reward[envs] = False
 
-    def observe_reward(self, reward: float | np.ndarray) -> None:
-        """Tell the policy the reward each env got for its last action (RTG checkpoints).
+    def _advance(self, n: int) -> Slots:
+        """Make room for each env's new step: a full window slides by one whole step."""
+        L = self.context_len
+        full = np.flatnonzero(self._len == L)
+        if full.size:
+            idx = torch.from_numpy(full).to(self.device)
+            for buf in self._context:
+                buf[idx, :-1] = buf[idx, 1:]  # the advanced-indexed right side is a copy
+        self._len = np.minimum(self._len + 1, L)
+        self._step += 1
+        # Windows late in a long episode keep the last start-step embedding.
+        start = np.minimum(self._step + 1 - self._len, self.model.config.max_timestep)
+        return Slots(
+            rows=torch.arange(n, device=self.device),
+            pos=torch.from_numpy(self._len - 1).to(self.device),
+            width=int(self._len.max()),
+            start=torch.from_numpy(start).to(self.device),
+        )
 
-        A scalar for one env, else one value per env. Behaviour-cloning checkpoints ignore it.
+    def observe_reward(self, reward: float | np.ndarray) -> None:
+        """Tell the policy the reward each env got for its last action (RTG policies).
+
+        A scalar for one env, else one value per env. Other policies ignore it.
         """
-        if self.policy_head != "rtg":
+        if not self.conditions_on_return:
             return
         if self._num_envs is None:
             raise RuntimeError(
@@ -389,14 +489,15 @@ class SMARTPolicy:
         ``episode_start[i]`` clears env i's context before its observation goes in (the
         observation is the new episode's first). Actions are clipped to the action space, and
         the clipped action is what enters the context. Returns ``(actions, None)``: the context
-        lives in the policy, so ``state`` must be None. The policy heads are deterministic;
+        lives in the policy, so ``state`` must be None. The policies are deterministic;
         ``deterministic`` is accepted for compatibility and has no effect.
         """
         if state is not None:
             raise ValueError(
-                "SMARTPolicy keeps each env's context itself: pass state=None (it returns None)"
+                f"{type(self).__name__} keeps each env's context itself: pass state=None "
+                "(it returns None)"
             )
-        self._require_policy_head()
+        self._check_can_act()
         self._require_task()
         frames, batched = self._frames_from(observation)
         n = frames.shape[0]
@@ -408,72 +509,26 @@ class SMARTPolicy:
                 f"{self._num_envs}: pass episode_start=np.ones({n}, dtype=bool) or call "
                 "reset() to start over with a different number of envs"
             )
-        if self.policy_head == "rtg":
+        if self.conditions_on_return:
             self._require_rewards(None if new_batch else ~starts)
         if new_batch:
             self._allocate(n)
         self._clear(starts)
         with torch.inference_mode(), self._inference_model() as model:
-            padded = self._act(model, frames)
+            slots = self._advance(n)
+            padded = self._act(model, frames, slots)
+            if not np.all(np.isfinite(padded)):
+                raise RuntimeError(
+                    f"the model produced non-finite actions {padded}; are its weights intact?"
+                )
             actions = np.clip(padded[:, self._slice], ACTION_LOW, ACTION_HIGH).astype(np.float32)
-            self._record_actions(model, actions)
-        if self.policy_head == "rtg":
+            # Only the task's slice is executed; the rest stays zero, as in the data.
+            executed = np.zeros((n, self.model.config.action_dim), dtype=np.float32)
+            executed[:, self._slice] = actions
+            self._record(model, slots, torch.from_numpy(executed).to(self.device))
+        if self.conditions_on_return:
             self._awaiting_reward[:] = True
         return (actions if batched else actions[0]), None
-
-    def _act(self, model: ControlTransformer, frames: Tensor) -> np.ndarray:
-        """Append each env's new frame to its window and read the policy head at it."""
-        L = self.context_len
-        full = np.flatnonzero(self._len == L)
-        if full.size:  # slide by one whole (o, a) pair
-            idx = torch.from_numpy(full).to(self.device)
-            for buf in self._buffers():
-                buf[idx, :-1] = buf[idx, 1:]  # the advanced-indexed right side is a copy
-        self._len = np.minimum(self._len + 1, L)
-        self._step += 1
-        n = frames.shape[0]
-        rows = torch.arange(n, device=self.device)
-        self._pos = torch.from_numpy(self._len - 1).to(self.device)
-        Lmax = int(self._len.max())
-        # Windows near the end of a long episode keep the last start-step embedding.
-        start = np.minimum(self._step + 1 - self._len, model.config.max_timestep)
-        start = torch.from_numpy(start).to(self.device)
-        query = torch.from_numpy(2 * self._len - 2).to(self.device)
-        if self.incremental:
-            self._obs_tok[rows, self._pos] = model.obs_tokenizer(frames).to(self._dtype)
-            self._act_tok[rows, self._pos] = 0  # a_t's slot: the causal mask hides it from o_t
-            tokens = model.embed_tokens(self._obs_tok[:, :Lmax], self._act_tok[:, :Lmax], start)
-            # The last token is some env's a_t placeholder, which no o_t attends to.
-            hidden = hidden_at(model, tokens[:, :-1], self._mask, query)
-        else:  # the official evaluation: re-encode every frame of the window each step
-            self._frames[rows, self._pos] = frames
-            self._actions[rows, self._pos] = 0
-            tokens = model.embed_tokens(
-                model.encode_observations(self._frames[:, :Lmax]),
-                model.encode_actions(self._actions[:, :Lmax]),
-                start,
-            )
-            T = 2 * Lmax
-            hidden = model.transformer(tokens, self._mask[:T, :T])[rows, query]
-        rtg = None
-        if self.policy_head == "rtg":
-            rtg = torch.from_numpy(self._rtg).to(self.device, torch.float32)[:, None]
-        out = model.policy_head_actions(hidden[:, None], rtg)[:, 0].float().cpu().numpy()
-        if not np.all(np.isfinite(out)):
-            raise RuntimeError(
-                f"the model produced non-finite actions {out}; are its weights intact?"
-            )
-        return out
-
-    def _record_actions(self, model: ControlTransformer, actions: np.ndarray) -> None:
-        padded = np.zeros((actions.shape[0], self.model.config.action_dim), dtype=np.float32)
-        padded[:, self._slice] = actions
-        padded_t = torch.from_numpy(padded).to(self.device)
-        rows = torch.arange(actions.shape[0], device=self.device)
-        if self.incremental:
-            self._act_tok[rows, self._pos] = model.action_tokenizer(padded_t).to(self._dtype)
-        else:
-            self._actions[rows, self._pos] = padded_t
 
     @contextlib.contextmanager
     def _inference_model(self):
@@ -481,7 +536,7 @@ class SMARTPolicy:
 
         bf16 runs a bf16 copy of the weights, so autocast does not re-cast every weight at every
         step. The copy is made again when ``self.model``'s weights change in place or its config
-        is replaced; after swapping modules by hand, make a new SMARTPolicy.
+        is replaced; after swapping modules by hand, make a new policy.
         """
         dev = self.device.type
         if self.precision == "fp32":
@@ -561,20 +616,12 @@ class SMARTPolicy:
             )
         return starts.astype(bool)
 
-    def _require_policy_head(self) -> None:
-        if self.policy_head is None:
-            raise RuntimeError(
-                f"checkpoint {self.source} has no policy head (it is pretrained only: "
-                "model.policy_head is null): finetune it with BC or RTG before acting; the "
-                "pretrained model is policy.model"
-            )
-
     def _require_task(self) -> None:
         if self._task is None:
             raise RuntimeError(
                 f"checkpoint {self.source} was trained on several tasks ({', '.join(self.meta.tasks)}): "
-                "choose the one to act in with SMARTPolicy.from_pretrained(..., task=...) or "
-                "policy.set_task(...)"
+                f"choose the one to act in with {type(self).__name__}.from_pretrained(..., task=...) "
+                "or policy.set_task(...)"
             )
 
     def _require_rewards(self, continuing: np.ndarray | None) -> None:
@@ -596,11 +643,117 @@ class SMARTPolicy:
 
     def __repr__(self) -> str:
         c = self.model.config
-        return (
-            f"SMARTPolicy(source={self.source!r}, task={self.task!r}, head={c.policy_head!r}, "
-            f"context_len={c.context_len}, image_size={c.image_size}, "
-            f"params={self.model.num_parameters():,}, precision={self.precision!r})"
-        )
+        fields = {
+            "source": self.source,
+            "task": self.task,
+            **self._repr_fields(),
+            "context_len": c.context_len,
+            "image_size": c.image_size,
+        }
+        listed = ", ".join(f"{k}={v!r}" for k, v in fields.items())
+        params = sum(p.numel() for p in self.model.parameters())
+        return f"{type(self).__name__}({listed}, params={params:,}, precision={self.precision!r})"
+
+
+def _weights_key(model: nn.Module, tensors: list[Tensor]) -> tuple:
+    """Changes when a weight is modified in place (optimizer steps, ``load_state_dict``).
+
+    ``tensors`` is the model's parameter and buffer list, taken again whenever ``model.config``
+    is replaced (as ``reinit_action_space`` does); walking the modules at every step would cost
+    more than the rest of the bookkeeping together.
+    """
+    return (id(model.config), *(-1 if t.is_inference() else t._version for t in tensors))
+
+
+# --------------------------------------------------------------------------------------------
+# SMART
+
+
+class SMARTPolicy(PixelPolicy):
+    """A Control Transformer with a policy head, acting on raw uint8 pixel observations.
+
+    Per env the context holds the window's frame embeddings and executed-action embeddings
+    (``incremental=True``, the default) or, with ``incremental=False``, its raw frames and
+    actions, re-encoded every step as the official evaluation does (for reference and
+    benchmarks). Other arguments: :class:`PixelPolicy`'s (``task``, ``device``, ``precision``,
+    ``target_return``, ``source``).
+    """
+
+    def __init__(
+        self,
+        model: ControlTransformer,
+        meta: CheckpointMeta,
+        *,
+        incremental: bool = True,
+        **kwargs: Any,
+    ):
+        super().__init__(model, meta, **kwargs)
+        self.incremental = bool(incremental)
+        self._dtype = torch.bfloat16 if self.precision == "bf16" else torch.float32
+        self._mask = causal_mask(model.config.context_len, self.device)
+
+    @property
+    def policy_head(self) -> str | None:
+        return self.model.config.policy_head
+
+    @property
+    def conditions_on_return(self) -> bool:
+        return self.policy_head == "rtg"
+
+    def _repr_fields(self) -> dict[str, Any]:
+        return {"head": self.policy_head}
+
+    def _check_can_act(self) -> None:
+        if self.policy_head is None:
+            raise RuntimeError(
+                f"checkpoint {self.source} has no policy head (it is pretrained only: "
+                "model.policy_head is null): finetune it with BC or RTG before acting; the "
+                "pretrained model is policy.model"
+            )
+
+    def _allocate_context(self, n: int) -> tuple[Tensor, ...]:
+        c, L, dev = self.model.config, self.model.config.context_len, self.device
+        if self.incremental:
+            self._obs_tok = torch.zeros(n, L, c.d_model, dtype=self._dtype, device=dev)
+            self._act_tok = torch.zeros(n, L, c.d_model, dtype=self._dtype, device=dev)
+            return self._obs_tok, self._act_tok
+        S = c.image_size
+        self._frames = torch.zeros(n, L, c.in_channels, S, S, dtype=torch.uint8, device=dev)
+        self._actions = torch.zeros(n, L, c.action_dim, dtype=torch.float32, device=dev)
+        return self._frames, self._actions
+
+    def _act(self, model: ControlTransformer, frames: Tensor, slots: Slots) -> np.ndarray:
+        """Append each env's new frame to its window and read the policy head at it."""
+        rows, pos, width = slots.rows, slots.pos, slots.width
+        query = 2 * pos  # o_t's token
+        if self.incremental:
+            self._obs_tok[rows, pos] = model.obs_tokenizer(frames).to(self._dtype)
+            self._act_tok[rows, pos] = 0  # a_t's slot: the causal mask hides it from o_t
+            tokens = model.embed_tokens(
+                self._obs_tok[:, :width], self._act_tok[:, :width], slots.start
+            )
+            # The last token is some env's a_t placeholder, which no o_t attends to.
+            hidden = hidden_at(model, tokens[:, :-1], self._mask, query)
+        else:  # the official evaluation: re-encode every frame of the window each step
+            self._frames[rows, pos] = frames
+            self._actions[rows, pos] = 0
+            tokens = model.embed_tokens(
+                model.encode_observations(self._frames[:, :width]),
+                model.encode_actions(self._actions[:, :width]),
+                slots.start,
+            )
+            T = 2 * width
+            hidden = model.transformer(tokens, self._mask[:T, :T])[rows, query]
+        rtg = None
+        if self.conditions_on_return:
+            rtg = torch.from_numpy(self._rtg).to(self.device, torch.float32)[:, None]
+        return model.policy_head_actions(hidden[:, None], rtg)[:, 0].float().cpu().numpy()
+
+    def _record(self, model: ControlTransformer, slots: Slots, executed: Tensor) -> None:
+        if self.incremental:
+            self._act_tok[slots.rows, slots.pos] = model.action_tokenizer(executed).to(self._dtype)
+        else:
+            self._actions[slots.rows, slots.pos] = executed
 
 
 def hidden_at(
@@ -633,16 +786,6 @@ def hidden_at(
     return model.ln_f(x)
 
 
-def _weights_key(model: ControlTransformer, tensors: list[Tensor]) -> tuple:
-    """Changes when a weight is modified in place (optimizer steps, ``load_state_dict``).
-
-    ``tensors`` is the model's parameter and buffer list, taken again whenever ``model.config``
-    is replaced (as ``reinit_action_space`` does); walking the modules at every step would cost
-    more than the rest of the bookkeeping together.
-    """
-    return (id(model.config), *(-1 if t.is_inference() else t._version for t in tensors))
-
-
 @functools.lru_cache(maxsize=1)
 def _reward_feedback_class() -> type:
     from stable_baselines3.common.vec_env import VecEnvWrapper
@@ -655,7 +798,7 @@ def _reward_feedback_class() -> type:
         Harmless for behaviour-cloning policies. Checks the env's spaces against the policy.
         """
 
-        def __init__(self, venv, policy: SMARTPolicy):
+        def __init__(self, venv, policy: PixelPolicy):
             super().__init__(venv)
             policy.check_env(venv)
             self.policy = policy
@@ -680,4 +823,14 @@ def __getattr__(name: str):
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-__all__ = ["RewardFeedback", "SMARTPolicy", "hidden_at", "make_model_card"]  # noqa: F822  (RewardFeedback: lazy)
+__all__ = [  # noqa: F822  (RewardFeedback: lazy)
+    "PixelPolicy",
+    "Policy",
+    "PolicyMeta",
+    "RewardFeedback",
+    "SMARTPolicy",
+    "Slots",
+    "check_env_fits",
+    "hidden_at",
+    "make_model_card",
+]

@@ -42,6 +42,7 @@ from smart_agents.checkpoint import CheckpointError, load_checkpoint
 from smart_agents.data.action_space import ActionSpaceLayout
 from smart_agents.evaluate import EvalResult, evaluate, write_results_json
 from smart_agents.model import ControlTransformer, ControlTransformerConfig
+from smart_agents.policy import PixelPolicy, Policy
 from smart_agents.train import TrainConfig
 
 S = 36  # the smallest frame both CNNs (ours and SB3's NatureCNN) take
@@ -312,6 +313,7 @@ def test_dt_pretrain_then_finetune_on_a_new_domain(datasets, tmp_path):
 def test_dt_policy_runs_under_the_evaluation_code():
     model, meta = tiny_dt(tasks=("cartpole-balance",))
     policy = DTPolicy(model, meta)
+    assert isinstance(policy, PixelPolicy) and isinstance(policy, Policy)
     result = evaluate(policy, n_episodes=2, num_envs=2, vectorization="sync", max_episode_steps=6)
     assert result.task == "cartpole-balance" and result.lengths == [6, 6]
     assert policy.return_to_go is not None and np.all(policy.return_to_go < 1000.0)
@@ -508,6 +510,7 @@ def test_sb3_cnn_policy_trains_saves_without_pickle_reloads_and_evaluates(tmp_pa
         assert not hasattr(model.replay_buffer, "next_observations")
 
     policy = load_sb3_policy(folder)
+    assert isinstance(policy, Policy)  # what evaluation drives
     rng = np.random.default_rng(0)
     obs = rng.integers(0, 256, (3, S, S, 3), dtype=np.uint8)
     expected, _ = model.predict(obs, deterministic=True)

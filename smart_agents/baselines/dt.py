@@ -13,9 +13,9 @@ downstream task's own data for the latter; pretraining is SMART's recipe
 (:func:`smart_agents.pretrain.pretrain`, method ``"dt"``).
 
 At evaluation each episode starts from a target return (the task's expert score, as in the
-paper and in DT) and every observed reward is subtracted from it: :class:`DTPolicy` has the same
-``predict`` / ``observe_reward`` protocol as an RTG :class:`~smart_agents.policy.SMARTPolicy`, so
-:func:`smart_agents.evaluate.evaluate` runs it unchanged.
+paper and in DT) and every observed reward is subtracted from it. :class:`DTPolicy` is a
+:class:`~smart_agents.policy.PixelPolicy` like the SMART policy, adding only how a step's
+(R, o, a) tokens enter its context, so :func:`smart_agents.evaluate.evaluate` runs it unchanged.
 
 Checkpoints are folders like the Control Transformer's (``config.json`` + ``model.safetensors``
 + ``README.md``, :class:`DTCheckpointMeta`) with their own format name,
@@ -34,7 +34,6 @@ from typing import Any, ClassVar
 
 import numpy as np
 import torch
-from gymnasium import spaces
 from torch import Tensor, nn
 
 from smart_agents.catalog import TaskSpec, get_task
@@ -56,6 +55,7 @@ from smart_agents.model import (
     dataclass_from_dict,
 )
 from smart_agents.objectives import action_mse
+from smart_agents.policy import PixelPolicy, Slots
 from smart_agents.pretrain import pretrain_with, register_method
 from smart_agents.train import (
     TrainConfig,
@@ -69,7 +69,6 @@ from smart_agents.train import (
 FORMAT = "smart-agents/decision-transformer"
 FORMAT_VERSION = 1
 TOKENS_PER_STEP = 3  # (R_t, o_t, a_t)
-ACTION_LOW, ACTION_HIGH = -1.0, 1.0  # every catalog env acts in Box(-1, 1)
 Evaluator = Callable[[nn.Module, int], dict[str, float]]
 
 
@@ -317,357 +316,56 @@ DTTrainer = Trainer  # the one training loop writes every checkpoint format
 # Acting
 
 
-class DTPolicy:
+class DTPolicy(PixelPolicy):
     """A Decision Transformer acting on raw uint8 pixels, with Stable-Baselines3's ``predict``.
 
     Per env it keeps the current episode's last ``context_len`` (R, o, a) triples laid out as the
     training windows are: slot 0 holds the window's first step, the start-step embedding is that
     step's index, and the action is read at the newest o_t. Each episode starts at the target
     return (default: the task's expert score) and each reward, reported with
-    :meth:`observe_reward` after every ``env.step``, is subtracted from it.
+    :meth:`observe_reward` after every ``env.step``, is subtracted from it. Arguments:
+    :class:`~smart_agents.policy.PixelPolicy`'s; it runs in fp32 unless asked for ``precision``.
     """
 
-    def __init__(
-        self,
-        model: DecisionTransformer,
-        meta: DTCheckpointMeta,
-        *,
-        task: str | None = None,
-        device: str | torch.device | None = None,
-        target_return: float | None = None,
-        source: str | None = None,
-    ):
-        if meta.model.action_dim != model.config.action_dim:
-            raise ValueError(
-                f"model acts in {model.config.action_dim} dims, its metadata says {meta.model.action_dim}"
-            )
-        self.device = torch.device(device) if device is not None else torch.device("cpu")
-        self.model = model.to(self.device)
-        self.meta = meta
-        self.source = source or "<in-memory model>"
-        self._task: TaskSpec | None = None
-        self._slice = slice(0, model.config.action_dim)
-        self._target_return: float | None = None
-        self._target_explicit = False
-        self._num_envs: int | None = None
-        if task is None and len(meta.tasks) == 1:
-            task = meta.tasks[0]
-        if task is not None:
-            self.set_task(task)
-        if target_return is not None:
-            self.set_target_return(target_return)
-
-    # -- loading and saving ------------------------------------------------------------
-
-    @classmethod
-    def from_pretrained(
-        cls,
-        name_or_path: str | os.PathLike,
-        *,
-        task: str | None = None,
-        device: str | torch.device | None = None,
-        target_return: float | None = None,
-        local_files_only: bool = False,
-        cache_dir: str | os.PathLike | None = None,
-        revision: str | None = None,
-    ) -> DTPolicy:
-        """Load a local DT checkpoint folder or a Hugging Face Hub repo holding one."""
-        from smart_agents import hub
-
-        folder = hub.resolve(
-            name_or_path, local_files_only=local_files_only, cache_dir=cache_dir, revision=revision
-        )
-        model, meta = load_dt_checkpoint(folder)
-        return cls(
-            model,
-            meta,
-            task=task,
-            device=device,
-            target_return=target_return,
-            source=os.fspath(name_or_path),
-        )
-
-    def save_pretrained(self, directory: str | os.PathLike) -> Path:
-        meta = dataclasses.replace(self.meta, model=self.model.config)
-        return save_dt_checkpoint(
-            directory, self.model, meta, model_card(meta, Path(directory).name)
-        )
-
-    # -- what the policy acts in -------------------------------------------------------
+    checkpoint = DTCheckpointMeta
+    default_precision = "fp32"  # the baseline's results were measured in fp32
 
     @property
-    def task(self) -> str | None:
-        return None if self._task is None else self._task.name
+    def conditions_on_return(self) -> bool:
+        return True
 
-    @property
-    def context_len(self) -> int:
-        return self.model.config.context_len
-
-    @property
-    def observation_space(self) -> spaces.Box:
-        c = self.model.config
-        return spaces.Box(0, 255, (c.image_size, c.image_size, c.in_channels), np.uint8)
-
-    @property
-    def action_space(self) -> spaces.Box:
-        dim = self._slice.stop - self._slice.start
-        return spaces.Box(ACTION_LOW, ACTION_HIGH, (dim,), np.float32)
-
-    @property
-    def target_return(self) -> float | None:
-        return self._target_return
-
-    @property
-    def return_to_go(self) -> np.ndarray | None:
-        """Each env's current return-to-go, or None before the first ``predict``."""
-        return None if self._num_envs is None else self._rtg.copy()
-
-    def set_task(self, task: str) -> None:
-        """Act in ``task``: its slice of the checkpoint's action layout. Clears the contexts."""
-        spec = get_task(task)
-        A = self.model.config.action_dim
-        try:
-            self._slice = self.meta.action_layout.slice(spec.name)
-        except ActionSpaceError as exc:
-            if spec.action_dim != A:
-                raise ValueError(
-                    f"checkpoint {self.source} acts in {A} action dims, which cannot drive "
-                    f"{spec.name} (action dim {spec.action_dim}): finetune it on that task first"
-                ) from exc
-            self._slice = slice(0, A)
-        self._task = spec
-        if not self._target_explicit:
-            self._target_return = None if spec.expert_score is None else float(spec.expert_score)
-        self.reset()
-
-    def set_target_return(self, target_return: float) -> None:
-        """The return each episode starts from; applies from each env's next episode."""
-        value = float(target_return)
-        if not math.isfinite(value):
-            raise ValueError(f"target_return must be finite, got {target_return!r}")
-        self._target_return = value
-        self._target_explicit = True
-
-    def check_env(self, env: Any) -> None:
-        """Raise unless ``env`` (a Gymnasium env or vector env, or an SB3 VecEnv) fits."""
-        obs_space = getattr(env, "single_observation_space", None) or env.observation_space
-        act_space = getattr(env, "single_action_space", None) or env.action_space
-        c = self.model.config
-        S, C = c.image_size, c.in_channels
-        if not (
-            isinstance(obs_space, spaces.Box)
-            and obs_space.dtype == np.uint8
-            and obs_space.shape in ((S, S, C), (C, S, S))
-        ):
-            raise ValueError(
-                f"the env observes {obs_space}, this checkpoint expects uint8 {S}x{S} frames"
-            )
-        self._require_task()
-        if not isinstance(act_space, spaces.Box) or act_space.shape != self.action_space.shape:
-            raise ValueError(
-                f"the env acts in {act_space}, this policy in {self.action_space.shape[0]} dims"
-            )
-
-    # -- context -----------------------------------------------------------------------
-
-    def reset(self) -> None:
-        """Forget every env's context; the next ``predict`` may use any number of envs."""
-        self._num_envs = None
-
-    def _allocate(self, n: int) -> None:
+    def _allocate_context(self, n: int) -> tuple[Tensor, ...]:
         c, L, dev = self.model.config, self.model.config.context_len, self.device
-        self._num_envs = n
-        self._len = np.zeros(n, dtype=np.int64)  # triples in each env's window (0..L)
-        self._step = np.full(n, -1, dtype=np.int64)  # episode step of each env's latest frame
-        self._rtg = np.full(n, np.nan)
-        self._awaiting_reward = np.zeros(n, dtype=bool)
         self._obs_tok = torch.zeros(n, L, c.d_model, device=dev)
         self._actions = torch.zeros(n, L, c.action_dim, device=dev)
         self._rtgs = torch.zeros(n, L, device=dev)
+        return self._obs_tok, self._actions, self._rtgs
 
-    def _clear(self, envs: np.ndarray) -> None:
-        self._len[envs] = 0
-        self._step[envs] = -1
-        self._rtg[envs] = np.nan if self._target_return is None else self._target_return
-        self._awaiting_reward[envs] = False
-
-    def observe_reward(self, reward: float | np.ndarray) -> None:
-        """The reward each env got for its last action: subtracted from its return-to-go."""
-        if self._num_envs is None:
-            raise RuntimeError(
-                "observe_reward() before any predict(): there is no action to reward"
-            )
-        r = np.asarray(reward, dtype=np.float64).reshape(-1)
-        if r.shape != (self._num_envs,) or not np.all(np.isfinite(r)):
-            raise ValueError(
-                f"expected {self._num_envs} finite reward(s), one per env, got {np.asarray(reward)!r}"
-            )
-        twice = ~self._awaiting_reward & (self._len > 0)
-        if twice.any():
-            raise RuntimeError(
-                f"env(s) {np.flatnonzero(twice).tolist()} already reported a reward since their "
-                "last action: call observe_reward() once per env.step()"
-            )
-        acted = self._awaiting_reward
-        self._rtg[acted] -= r[acted]
-        self._awaiting_reward[:] = False
-
-    # -- acting ------------------------------------------------------------------------
-
-    def predict(
-        self,
-        observation: np.ndarray | Tensor,
-        state: Any = None,
-        episode_start: np.ndarray | None = None,
-        deterministic: bool = True,
-    ) -> tuple[np.ndarray, None]:
-        """Actions for one observation ``(H, W, C)`` / ``(C, H, W)`` or a batch ``(N, ...)``.
-
-        ``episode_start[i]`` clears env i's context first (its observation is a new episode's
-        first). Actions are clipped to [-1, 1]. DT is deterministic; ``deterministic`` is
-        accepted for compatibility.
-        """
-        if state is not None:
-            raise ValueError("DTPolicy keeps each env's context itself: pass state=None")
-        self._require_task()
-        frames, batched = self._frames_from(observation)
-        n = frames.shape[0]
-        starts = (
-            np.zeros(n, dtype=bool)
-            if episode_start is None
-            else np.array(episode_start, dtype=bool).reshape(-1)  # a copy: we may set it
-        )
-        if starts.shape != (n,):
-            raise ValueError(f"episode_start must have shape ({n},), got {starts.shape}")
-        if self._num_envs != n:
-            if self._num_envs is not None and not starts.all():
-                raise ValueError(
-                    f"the observation batch has {n} env(s) but the policy holds contexts for "
-                    f"{self._num_envs}: pass episode_start=np.ones({n}, bool) or call reset()"
-                )
-            self._allocate(n)
-            starts[:] = True
-        self._clear(starts)
-        if self._target_return is None:
-            raise RuntimeError(
-                f"task {self.task} has no expert score to start return-to-go from: call "
-                "policy.set_target_return(R) first"
-            )
-        waiting = np.flatnonzero(self._awaiting_reward & (self._len > 0))
-        if waiting.size:
-            raise RuntimeError(
-                f"the policy was not told the reward of env(s) {waiting.tolist()}'s last action: "
-                "call policy.observe_reward(reward) after each env.step()"
-            )
-        was_training = self.model.training
-        self.model.eval()
-        try:
-            with torch.inference_mode():
-                actions = self._act(frames)
-        finally:
-            self.model.train(was_training)
-        self._awaiting_reward[:] = True
-        return (actions if batched else actions[0]), None
-
-    def _act(self, frames: Tensor) -> np.ndarray:
-        model, L = self.model, self.context_len
-        full = np.flatnonzero(self._len == L)
-        if full.size:  # slide by one whole (R, o, a) triple
-            idx = torch.from_numpy(full).to(self.device)
-            for buf in (self._obs_tok, self._actions, self._rtgs):
-                buf[idx, :-1] = buf[idx, 1:]
-        self._len = np.minimum(self._len + 1, L)
-        self._step += 1
-        n = frames.shape[0]
-        rows = torch.arange(n, device=self.device)
-        pos = torch.from_numpy(self._len - 1).to(self.device)
+    def _act(self, model: DecisionTransformer, frames: Tensor, slots: Slots) -> np.ndarray:
+        rows, pos, width = slots.rows, slots.pos, slots.width
         self._obs_tok[rows, pos] = model.obs_tokenizer(frames).float()
         self._actions[rows, pos] = 0.0  # a_t's slot: the causal mask hides it from o_t
         self._rtgs[rows, pos] = torch.from_numpy(self._rtg).to(self.device, torch.float32)
-        Lmax = int(self._len.max())
-        # Windows late in a long episode keep the last start-step embedding.
-        start = np.minimum(self._step + 1 - self._len, model.config.max_timestep)
         tokens = model.embed_tokens(
-            self._rtgs[:, :Lmax],
-            self._obs_tok[:, :Lmax],
-            model.action_tokenizer(self._actions[:, :Lmax]),
-            torch.from_numpy(start).to(self.device),
+            self._rtgs[:, :width],
+            self._obs_tok[:, :width],
+            model.action_tokenizer(self._actions[:, :width]),
+            slots.start,
         )
         hidden = model.transformer(tokens)[rows, TOKENS_PER_STEP * pos + 1]
-        padded = model.action_from_hidden(hidden).float()
-        # Only the task's slice is executed; the rest of the padded vector stays zero, as in the data.
-        executed = torch.zeros_like(padded)
-        executed[:, self._slice] = padded[:, self._slice].clamp(ACTION_LOW, ACTION_HIGH)
-        self._actions[rows, pos] = executed
-        return executed[:, self._slice].cpu().numpy().astype(np.float32)
+        return model.action_from_hidden(hidden).float().cpu().numpy()
 
-    def _frames_from(self, observation: np.ndarray | Tensor) -> tuple[Tensor, bool]:
-        c = self.model.config
-        S, C = c.image_size, c.in_channels
-        if isinstance(observation, Tensor):
-            observation = observation.detach().cpu().numpy()
-        obs = np.asarray(observation)
-        if obs.dtype != np.uint8 or obs.ndim not in (3, 4):
-            raise ValueError(
-                f"expected uint8 frames ({S}, {S}, {C}) or ({C}, {S}, {S}), optionally batched; "
-                f"got {obs.dtype} {obs.shape}"
-            )
-        batched = obs.ndim == 4
-        obs = obs if batched else obs[None]
-        if obs.shape[1:] == (S, S, C):
-            obs = obs.transpose(0, 3, 1, 2)
-        elif obs.shape[1:] != (C, S, S):
-            raise ValueError(
-                f"the observation has shape {np.shape(observation)}; this checkpoint expects "
-                f"{S}x{S} frames with {C} channels (make the env with image_size={S})"
-            )
-        return torch.from_numpy(np.ascontiguousarray(obs)).to(self.device), batched
-
-    def _require_task(self) -> None:
-        if self._task is None:
-            raise RuntimeError(
-                f"checkpoint {self.source} was trained on several tasks ({', '.join(self.meta.tasks)}): "
-                "choose one with DTPolicy(..., task=...) or policy.set_task(...)"
-            )
-
-    def __repr__(self) -> str:
-        c = self.model.config
-        return (
-            f"DTPolicy(source={self.source!r}, task={self.task!r}, context_len={c.context_len}, "
-            f"image_size={c.image_size}, params={self.model.num_parameters():,})"
-        )
+    def _record(self, model: DecisionTransformer, slots: Slots, executed: Tensor) -> None:
+        self._actions[slots.rows, slots.pos] = executed
 
 
-def make_dt_evaluator(
-    meta: DTCheckpointMeta,
-    task: str,
-    n_episodes: int = 10,
-    num_envs: int = 2,
-    seed: int = 0,
-    vectorization: str = "async",
-    target_return: float | None = None,
-) -> Evaluator:
-    """An evaluator for the trainer: ``(model, epoch) -> {"return_mean", "return_std", ...}``."""
-    from smart_agents.evaluate import evaluate
+def make_dt_evaluator(meta: DTCheckpointMeta, task: str | TaskSpec, **kwargs: Any) -> Evaluator:
+    """An evaluator for the trainer, ``(model, epoch) -> {"return_mean", ...}``: that of
+    :func:`smart_agents.evaluate.make_evaluator` (whose keywords ``kwargs`` are) with a DTPolicy."""
+    from smart_agents.evaluate import make_evaluator
 
-    def evaluator(model: nn.Module, epoch: int) -> dict[str, float]:
-        policy = DTPolicy(
-            model,
-            dataclasses.replace(meta, model=model.config),
-            task=task,
-            device=next(model.parameters()).device,
-            target_return=target_return,
-            source=f"epoch {epoch}",
-        )
-        r = evaluate(policy, task, n_episodes, num_envs, seed, vectorization)
-        score = r.normalized_score
-        return {
-            "return_mean": r.mean,
-            "return_std": r.std,
-            "normalized_score": math.nan if score is None else score,
-        }
-
-    return evaluator
+    kwargs.setdefault("precision", DTPolicy.default_precision)
+    return make_evaluator(meta, task, policy_class=DTPolicy, **kwargs)
 
 
 # --------------------------------------------------------------------------------------------
@@ -767,7 +465,9 @@ def finetune_dt(
         },
     )
     if evaluator is None and eval_episodes > 0:
-        evaluator = make_dt_evaluator(meta, spec.name, eval_episodes, eval_envs, seed=train.seed)
+        evaluator = make_dt_evaluator(
+            meta, spec, n_episodes=eval_episodes, num_envs=eval_envs, seed=train.seed
+        )
     title = "Decision Transformer (finetuned)" if checkpoint else "Decision Transformer (scratch)"
     trainer = Trainer(
         model,

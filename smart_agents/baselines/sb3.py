@@ -43,7 +43,7 @@ from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.common.vec_env import DummyVecEnv
 from tqdm.auto import tqdm
 
-from smart_agents.catalog import get_task
+from smart_agents.catalog import TaskSpec, get_task
 from smart_agents.checkpoint import (
     COMMON_FIELDS,
     CONFIG_NAME,
@@ -53,6 +53,7 @@ from smart_agents.checkpoint import (
     read_config_json,
     write_checkpoint_files,
 )
+from smart_agents.policy import check_env_fits
 
 ALGOS = ("sac", "ppo")
 POLICY = "CnnPolicy"
@@ -366,7 +367,8 @@ def load_sb3_policy(directory: str | os.PathLike, device: str | torch.device = "
 
 
 class SB3Policy:
-    """An SB3 policy with the interface :func:`smart_agents.evaluate.evaluate` drives.
+    """An SB3 policy with the interface :func:`smart_agents.evaluate.evaluate` drives (the
+    :class:`smart_agents.policy.Policy` protocol).
 
     ``predict`` is the SB3 policy's own (it takes the env's raw (H, W, 3) frames and transposes
     them itself); ``reset`` and ``observe_reward`` are no-ops, since the CNN policies are
@@ -382,9 +384,10 @@ class SB3Policy:
     def task(self) -> str:
         return self.meta.tasks[0]
 
-    def set_task(self, task: str) -> None:
-        if get_task(task).name != self.task:
-            raise ValueError(f"{self.source} was trained on {self.task}, not {task}")
+    def set_task(self, task: str | TaskSpec) -> None:
+        name = task.name if isinstance(task, TaskSpec) else get_task(task).name
+        if name != self.task:
+            raise ValueError(f"{self.source} was trained on {self.task}, not {name}")
 
     @property
     def observation_space(self) -> spaces.Box:
@@ -396,19 +399,8 @@ class SB3Policy:
         return _box_from_dict(self.meta.action_space)
 
     def check_env(self, env: Any) -> None:
-        obs_space = getattr(env, "single_observation_space", None) or env.observation_space
-        act_space = getattr(env, "single_action_space", None) or env.action_space
-        S = self.meta.render["image_size"]
-        if not (
-            isinstance(obs_space, spaces.Box)
-            and obs_space.dtype == np.uint8
-            and obs_space.shape in ((S, S, 3), (3, S, S))
-        ):
-            raise ValueError(
-                f"the env observes {obs_space}, this policy expects uint8 {S}x{S} frames"
-            )
-        if not isinstance(act_space, spaces.Box) or act_space.shape != self.action_space.shape:
-            raise ValueError(f"the env acts in {act_space}, this policy in {self.action_space}")
+        about = f"{self.meta.algo} policy {self.source}, render settings {self.meta.render}"
+        check_env_fits(env, self.observation_space, self.action_space, about)
 
     def reset(self) -> None:
         pass
