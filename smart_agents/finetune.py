@@ -20,7 +20,7 @@ from typing import Any
 import torch
 
 from smart_agents import hub
-from smart_agents.catalog import get_task
+from smart_agents.catalog import TaskSpec, get_task
 from smart_agents.checkpoint import (
     CheckpointMeta,
     load_checkpoint,
@@ -95,10 +95,16 @@ def _load_start(
 
 
 def build_model(
-    cfg: FinetuneConfig, dataset_render: dict[str, Any], episode_length: int
+    cfg: FinetuneConfig,
+    dataset_render: dict[str, Any],
+    episode_length: int,
+    spec: TaskSpec | None = None,
 ) -> tuple[ControlTransformer, ActionSpaceLayout, str, CheckpointMeta | None]:
-    """The model to finetune, with its policy head, in the action layout the task acts in."""
-    spec = get_task(cfg.task)
+    """The model to finetune, with its policy head, in the action layout the task acts in.
+
+    ``spec`` is ``cfg.task``'s catalog entry (looked up when not given).
+    """
+    spec = spec or get_task(cfg.task)
     state, start_meta, init = _load_start(cfg)
     if start_meta is None:
         layout = ActionSpaceLayout.from_tasks([spec.name])
@@ -160,7 +166,7 @@ def finetune(
             cfg.dataset, "rewards", "RTG finetuning needs rewards, and this dataset's are all zero"
         )
     model, layout, init, start_meta = build_model(
-        cfg, dict(data.render), int(data.meta["episode_length"])
+        cfg, dict(data.render), int(data.meta["episode_length"]), spec
     )
     facts = dataset_facts([data], layout)
     if cfg.freeze_encoder:
@@ -196,7 +202,7 @@ def finetune(
     evaluator = (
         make_evaluator(
             meta,
-            spec.name,
+            spec,
             n_episodes=cfg.eval_episodes,
             num_envs=cfg.eval_envs,
             seed=cfg.eval_seed,
