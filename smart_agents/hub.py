@@ -13,6 +13,7 @@ import os
 from pathlib import Path
 
 from smart_agents import zoo
+from smart_agents.catalog import TaskSpec
 
 CHECKPOINT_FILES = ("config.json", "model.safetensors", "README.md")
 _TRUE = {"1", "on", "yes", "true"}
@@ -94,6 +95,21 @@ def resolve(
         local_files_only=local_files_only,
         zoo_dir=zoo_dir,
     )
+
+
+def zoo_policy(
+    name: str, task: str | TaskSpec, zoo_dir: str | os.PathLike | None = None
+) -> str | None:
+    """The name of the zoo's policy finetuned from zoo checkpoint ``name`` for ``task``, if the
+    zoo has one. A local folder is what it names, and a task outside the catalog binds nothing
+    (acting in it says why)."""
+    if Path(name).expanduser().exists() or _looks_like_path(name):
+        return None
+    try:
+        entry = zoo.policy_for(name, task, zoo_dir)
+    except KeyError:
+        return None
+    return None if entry is None else entry.name
 
 
 def download(
@@ -198,4 +214,5 @@ __all__ = [
     "hub_offline",
     "push_folder",
     "resolve",
+    "zoo_policy",
 ]

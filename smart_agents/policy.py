@@ -48,8 +48,10 @@ import contextlib
 import copy
 import dataclasses
 import functools
+import logging
 import math
 import os
+import shlex
 import tempfile
 from pathlib import Path
 from typing import Any, ClassVar, Protocol, TypeVar, runtime_checkable
@@ -60,7 +62,7 @@ import torch.nn.functional as F
 from gymnasium import spaces
 from torch import Tensor, nn
 
-from smart_agents import hub
+from smart_agents import hub, zoo
 from smart_agents.catalog import TaskSpec, get_task
 from smart_agents.checkpoint import CheckpointMeta, load_checkpoint, save_checkpoint
 from smart_agents.checkpoint import model_card as make_model_card
@@ -69,6 +71,7 @@ from smart_agents.model import ControlTransformer, causal_mask
 from smart_agents.precision import resolve_precision
 
 ACTION_LOW, ACTION_HIGH = -1.0, 1.0  # every catalog env acts in Box(-1, 1)
+logger = logging.getLogger(__name__)
 P = TypeVar("P", bound="PixelPolicy")
 
 
@@ -209,6 +212,7 @@ class PixelPolicy(abc.ABC):
         self.meta = meta
         self.source = source or "<in-memory model>"
         self.precision = resolve_precision(precision or self.default_precision, self.device)
+        self.zoo_dir: str | os.PathLike | None = None  # the zoo from_pretrained looked in
         self._inference: nn.Module | None = None
         self._inference_key: tuple | None = None
         self._tensors: list[Tensor] = []
@@ -270,12 +274,19 @@ class PixelPolicy(abc.ABC):
     ) -> P:
         """Load a local checkpoint folder, a zoo name or a Hugging Face Hub repo id.
 
-        ``kwargs`` are the constructor's (``device``, ``precision``, ``target_return``, ...).
+        With ``task=``, a zoo name whose checkpoint the zoo has a policy finetuned from for that
+        task loads that policy instead (it says so in the log; ``policy.source`` is its name);
+        otherwise the checkpoint itself loads, acting in ``task``. ``kwargs`` are the
+        constructor's (``device``, ``precision``, ``target_return``, ...).
 
         Loading is strict: a missing or unexpected weight, a shape mismatch or a malformed
         ``config.json`` raises :class:`smart_agents.checkpoint.CheckpointError` naming it.
         """
         name = os.fspath(name_or_path)
+        bound = hub.zoo_policy(name, task, zoo_dir) if task is not None else None
+        if bound is not None:
+            logger.info("%s with task %s: loading the zoo's policy %s", name, task, bound)
+            name = bound
         folder = hub.resolve(
             name,
             local_files_only=local_files_only,
@@ -284,7 +295,9 @@ class PixelPolicy(abc.ABC):
             zoo_dir=zoo_dir,
         )
         model, meta = load_checkpoint(folder, meta_class=cls.checkpoint)
-        return cls(model, meta, task=task, source=name, **kwargs)
+        policy = cls(model, meta, task=task, source=name, **kwargs)
+        policy.zoo_dir = zoo_dir
+        return policy
 
     def save_pretrained(
         self, directory: str | os.PathLike, *, model_card: str | None = None
@@ -704,12 +717,30 @@ class SMARTPolicy(PixelPolicy):
         return {"head": self.policy_head}
 
     def _check_can_act(self) -> None:
-        if self.policy_head is None:
-            raise RuntimeError(
-                f"checkpoint {self.source} has no policy head (it is pretrained only: "
-                "model.policy_head is null): finetune it with BC or RTG before acting; the "
-                "pretrained model is policy.model"
+        if self.policy_head is not None:
+            return
+        # Point at what acts: the zoo's policies finetuned from this checkpoint, and the command.
+        try:
+            finetuned = list(zoo.finetuned_from(self.source, self.zoo_dir))
+        except zoo.ZooError:
+            finetuned = []
+        task = self.task or "TASK"
+        command = (
+            f"smart-agents finetune {task} DATASET --checkpoint {shlex.quote(self.source)} "
+            f"--method bc --out runs/bc-{task}"
+        )
+        if finetuned:
+            zoo_hint = (
+                f"the zoo has policies finetuned from it for {', '.join(finetuned)}: "
+                f'SMARTPolicy.from_pretrained("{self.source}", task="{finetuned[0]}")'
             )
+        else:
+            zoo_hint = "the zoo has no policy finetuned from it"
+        raise RuntimeError(
+            f"checkpoint {self.source} has no policy head (it is pretrained only: "
+            f"model.policy_head is null): finetune it with BC or RTG before acting "
+            f"(`{command}`); {zoo_hint}; the pretrained model is policy.model"
+        )
 
     def _allocate_context(self, n: int) -> tuple[Tensor, ...]:
         c, L, dev = self.model.config, self.model.config.context_len, self.device

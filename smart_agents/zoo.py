@@ -11,6 +11,14 @@ the sha256 and size of its ``model.safetensors``, which are checked before the w
     sha256 = "<64 hex digits>"
     size = 43359360                     # bytes of model.safetensors
 
+A finetuned policy also names the checkpoint it was finetuned from and its task, so
+``SMARTPolicy.from_pretrained("smart-exploratory", task="cartpole-balance")`` finds it::
+
+    [checkpoints.smart-exploratory-bc-cartpole-balance]
+    base = "smart-exploratory"
+    task = "cartpole-balance"
+    ...
+
 The zoo directory is ``$SMART_AGENTS_ZOO`` when set, else the package's ``zoo/`` folder; every
 function also takes ``zoo_dir`` explicitly.
 """
@@ -25,6 +33,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from smart_agents import resources
+from smart_agents.catalog import TaskSpec, get_task
 from smart_agents.files import atomic_write_text, sha256_file
 
 if sys.version_info >= (3, 11):
@@ -49,7 +58,10 @@ class ZooIntegrityError(ValueError):
 
 @dataclass(frozen=True)
 class ZooEntry:
-    """One named checkpoint. Exactly one of ``path`` (under the zoo folder) and ``repo_id``."""
+    """One named checkpoint. Exactly one of ``path`` (under the zoo folder) and ``repo_id``.
+
+    A policy finetuned from another zoo checkpoint names it (``base``) and its ``task``.
+    """
 
     name: str
     description: str
@@ -58,6 +70,8 @@ class ZooEntry:
     path: str | None = None
     repo_id: str | None = None
     revision: str | None = None
+    base: str | None = None
+    task: str | None = None
 
     @property
     def source(self) -> str:
@@ -90,7 +104,14 @@ def load_registry(zoo_dir: str | os.PathLike | None = None) -> dict[str, ZooEntr
     table = raw.get("checkpoints", {})
     if not isinstance(table, dict):
         raise ZooError(f"{path}: 'checkpoints' must be a table of [checkpoints.<name>] entries")
-    return {name: _entry(path, name, fields) for name, fields in table.items()}
+    registry = {name: _entry(path, name, fields) for name, fields in table.items()}
+    for entry in registry.values():
+        if entry.base is not None and entry.base not in registry:
+            raise ZooError(
+                f"{path}: [checkpoints.{entry.name}]: 'base' names {entry.base!r}, which is not "
+                f"in the registry; zoo names: {', '.join(sorted(registry))}"
+            )
+    return registry
 
 
 def _entry(path: Path, name: str, fields: object) -> ZooEntry:
@@ -106,6 +127,8 @@ def _entry(path: Path, name: str, fields: object) -> ZooEntry:
         "path": str,
         "repo_id": str,
         "revision": str,
+        "base": str,
+        "task": str,
     }
     unknown = sorted(set(fields) - set(kinds))
     if unknown:
@@ -126,6 +149,13 @@ def _entry(path: Path, name: str, fields: object) -> ZooEntry:
         )
     if fields["size"] < 1:
         raise ZooError(f"{where}: 'size' must be a positive number of bytes")
+    if "base" in fields and "task" not in fields:
+        raise ZooError(f"{where}: a policy finetuned from 'base' names its 'task' too")
+    if "task" in fields:
+        try:
+            fields = {**fields, "task": get_task(fields["task"]).name}
+        except KeyError as exc:
+            raise ZooError(f"{where}: field 'task': {exc.args[0]}") from exc
     return ZooEntry(name=name, **fields)
 
 
@@ -152,6 +182,20 @@ def local_folder(entry: ZooEntry, zoo_dir: str | os.PathLike | None = None) -> P
     if entry.path is None:
         raise ZooError(f"zoo checkpoint {entry.name!r} lives on the Hub ({entry.repo_id})")
     return directory(zoo_dir) / entry.path
+
+
+def finetuned_from(base: str, zoo_dir: str | os.PathLike | None = None) -> dict[str, ZooEntry]:
+    """The zoo's policies finetuned from zoo checkpoint ``base``, by task (sorted)."""
+    found = {e.task: e for e in entries(zoo_dir) if e.base == base and e.task is not None}
+    return dict(sorted(found.items()))
+
+
+def policy_for(
+    base: str, task: str | TaskSpec, zoo_dir: str | os.PathLike | None = None
+) -> ZooEntry | None:
+    """The zoo's policy finetuned from ``base`` for ``task`` (a catalog name, env id or spec)."""
+    spec = task if isinstance(task, TaskSpec) else get_task(task)
+    return finetuned_from(base, zoo_dir).get(spec.name)
 
 
 def verify(entry: ZooEntry, folder: str | os.PathLike) -> Path:
@@ -184,12 +228,15 @@ def register(
     *,
     repo_id: str | None = None,
     revision: str | None = None,
+    base: str | None = None,
+    task: str | None = None,
     zoo_dir: str | os.PathLike | None = None,
 ) -> ZooEntry:
     """Add (or replace) an entry for a checkpoint folder, hashing its weights.
 
     Without ``repo_id`` the folder must lie inside the zoo folder and is recorded relative to
-    it; with ``repo_id`` the folder is only hashed (it is the local copy of that Hub repo).
+    it; with ``repo_id`` the folder is only hashed (it is the local copy of that Hub repo). A
+    finetuned policy names the zoo checkpoint it was finetuned from (``base``) and its ``task``.
     """
     root = directory(zoo_dir)
     folder = Path(folder)
@@ -206,10 +253,16 @@ def register(
         fields["repo_id"] = repo_id
         if revision is not None:
             fields["revision"] = revision
+    if base is not None:
+        fields["base"] = base
+    if task is not None:
+        fields["task"] = task
     fields["sha256"] = sha256_file(weights)
     fields["size"] = weights.stat().st_size
     entry = _entry(root / REGISTRY_NAME, name, fields)
     registry = load_registry(root)
+    if base is not None and base not in registry:
+        raise ZooError(f"base {base!r} is not a zoo name; zoo names: {', '.join(sorted(registry))}")
     registry[name] = entry
     _write_registry(root / REGISTRY_NAME, registry)
     return entry
@@ -221,9 +274,11 @@ _HEADER = """\
 #   description  one line, shown by smart_agents.zoo.list()
 #   path         folder under zoo/ holding config.json, model.safetensors, README.md
 #   repo_id      or a Hugging Face Hub repo holding the same three files (revision: optional)
+#   base, task   a finetuned policy: the zoo checkpoint it was finetuned from, and its task
+#                (SMARTPolicy.from_pretrained(base, task=task) loads it)
 #   sha256       hex sha256 of model.safetensors, checked before the weights are used
 #   size         bytes of model.safetensors
-# Add entries with smart_agents.zoo.register(name, folder, description).
+# Add entries with smart_agents.zoo.register(name, folder, description[, base=..., task=...]).
 """
 
 
@@ -232,7 +287,7 @@ def _write_registry(path: Path, registry: dict[str, ZooEntry]) -> None:
     for name in sorted(registry):
         e = registry[name]
         lines.append(f"\n[checkpoints.{name}]")
-        for key in ("description", "path", "repo_id", "revision", "sha256", "size"):
+        for key in ("description", "path", "repo_id", "revision", "base", "task", "sha256", "size"):
             value = getattr(e, key)
             if value is not None:
                 # JSON string escapes are valid TOML basic-string escapes.
@@ -265,12 +320,14 @@ __all__ = [
     "ZooIntegrityError",
     "directory",
     "entries",
+    "finetuned_from",
     "format_table",
     "get",
     "list",
     "load_registry",
     "local_folder",
     "names",
+    "policy_for",
     "register",
     "sha256_file",
     "verify",

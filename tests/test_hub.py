@@ -176,3 +176,85 @@ def test_empty_zoo_and_unknown_zoo_name(tmp_path):
     outside = write_checkpoint(tmp_path / "outside")
     with pytest.raises(ZooError, match="not inside the zoo folder"):
         zoo.register("x", outside, "d", zoo_dir=tmp_path / "zoo")
+
+
+@pytest.fixture
+def zoo_with_a_finetuned_policy(tmp_path, monkeypatch):
+    """A zoo holding a pretrained-only checkpoint and a BC policy finetuned from it."""
+    root = tmp_path / "zoo"
+    write_checkpoint(root / "tiny-pre", policy_head=None)
+    write_checkpoint(root / "tiny-pre-bc", seed=1)
+    zoo.register("tiny-pre", root / "tiny-pre", "pretrained only", zoo_dir=root)
+    zoo.register(
+        "tiny-pre-bc",
+        root / "tiny-pre-bc",
+        "tiny-pre finetuned with BC",
+        base="tiny-pre",
+        task="smart_agents/cartpole-swingup-v0",  # an env id is recorded as the catalog name
+        zoo_dir=root,
+    )
+    monkeypatch.setenv("SMART_AGENTS_ZOO", str(root))
+    return root
+
+
+def test_a_task_binds_the_zoo_policy_finetuned_from_a_checkpoint(zoo_with_a_finetuned_policy):
+    root = zoo_with_a_finetuned_policy
+    entry = zoo.get("tiny-pre-bc")
+    assert (entry.base, entry.task) == ("tiny-pre", "cartpole-swingup")
+    text = (root / "registry.toml").read_text()
+    assert 'base = "tiny-pre"' in text and 'task = "cartpole-swingup"' in text
+    assert zoo.finetuned_from("tiny-pre") == {"cartpole-swingup": entry}
+
+    bound = SMARTPolicy.from_pretrained("tiny-pre", task="cartpole-swingup", precision="fp32")
+    assert bound.source == "tiny-pre-bc" and "tiny-pre-bc" in repr(bound)
+    assert bound.policy_head == "bc" and bound.task == "cartpole-swingup"
+    direct = SMARTPolicy.from_pretrained("tiny-pre-bc", precision="fp32")
+    obs = np.random.default_rng(0).integers(0, 256, (IMAGE_SIZE, IMAGE_SIZE, 3), dtype=np.uint8)
+    np.testing.assert_array_equal(bound.predict(obs)[0], direct.predict(obs)[0])
+
+    # No zoo policy for that task, or a folder rather than a zoo name: the checkpoint itself.
+    unbound = SMARTPolicy.from_pretrained("tiny-pre", task="cartpole-balance")
+    assert unbound.source == "tiny-pre" and unbound.policy_head is None
+    folder = SMARTPolicy.from_pretrained(root / "tiny-pre", task="cartpole-swingup")
+    assert folder.policy_head is None
+
+
+def test_a_pretrained_checkpoint_says_which_zoo_policies_act(zoo_with_a_finetuned_policy):
+    policy = SMARTPolicy.from_pretrained("tiny-pre")
+    obs = np.zeros((IMAGE_SIZE, IMAGE_SIZE, 3), np.uint8)
+    with pytest.raises(RuntimeError, match="no policy head") as info:
+        policy.predict(obs)
+    message = str(info.value)
+    assert "smart-agents finetune cartpole-swingup DATASET --checkpoint tiny-pre" in message
+    assert 'from_pretrained("tiny-pre", task="cartpole-swingup")' in message
+
+
+def test_registry_base_and_task_are_checked(tmp_path):
+    root = tmp_path / "zoo"
+    write_checkpoint(root / "a")
+    with pytest.raises(ZooError, match="base 'missing' is not a zoo name"):
+        zoo.register("a", root / "a", "d", base="missing", task="cartpole-swingup", zoo_dir=root)
+    sha = "a" * 64
+    for body, match in [
+        (
+            f"[checkpoints.a]\ndescription='x'\nsha256='{sha}'\nsize=1\npath='a'\nbase='b'\n",
+            "'task'",
+        ),
+        (
+            f"[checkpoints.a]\ndescription='x'\nsha256='{sha}'\nsize=1\npath='a'\ntask='walker-fly'\n",
+            "unknown task",
+        ),
+        (
+            f"[checkpoints.a]\ndescription='x'\nsha256='{sha}'\nsize=1\npath='a'\nbase='b'\n"
+            "task='walker-walk'\n",
+            "'base' names 'b'",
+        ),
+    ]:
+        (tmp_path / "registry.toml").write_text(body)
+        with pytest.raises(ZooError, match=match):
+            zoo.load_registry(tmp_path)
+
+
+def test_the_package_zoo_binds_smart_exploratory_to_its_cartpole_policy():
+    entry = zoo.policy_for("smart-exploratory", "cartpole-balance", resources.zoo_dir())
+    assert entry is not None and entry.name == "smart-exploratory-bc-cartpole-balance"
