@@ -4,8 +4,8 @@ From a pretrained checkpoint, or from scratch with the same architecture (the pa
 baseline: ``scratch=True`` keeps the checkpoint's config and draws fresh weights). Everything is
 finetuned by default (the paper found freezing works only on easy tasks); ``freeze_encoder``
 trains the policy head alone. A task whose domain the checkpoint's action layout lacks (an
-unseen domain) re-initialises the action tokenizer and the action heads for its action space.
-Evaluation runs after every epoch; ``best/`` keeps the best checkpoint by return, ``last/`` the
+unseen domain) re-initialises the action tokenizer and the action heads for its action space,
+which then train even with ``freeze_encoder``. Evaluation runs after every epoch; ``best/`` keeps the best checkpoint by return, ``last/`` the
 last.
 """
 
@@ -45,6 +45,9 @@ METHODS = ("bc", "rtg")
 DOWNSTREAM_EPOCHS = 20  # the paper's downstream epochs
 # Heads a finetuned model adds on top of a pretrained one (absent from pretrained checkpoints).
 _POLICY_PREFIXES = ("bc_head.", "rtg_head.", "rtg_embedding.")
+# What `reinit_action_space` draws afresh besides the policy heads: a new action space's
+# tokenizer and action heads, which finetuning must then train.
+ACTION_SPACE_PREFIXES = ("action_tokenizer.", "inverse_head.", "masked_control_head.")
 
 
 @dataclass
@@ -144,9 +147,15 @@ def build_model(
     return model, layout, init, start_meta
 
 
-def freeze_all_but_policy_head(model: ControlTransformer) -> None:
+def freeze_encoder(model: ControlTransformer, new_action_space: bool = False) -> None:
+    """Train the policy head only; after a new action space also its fresh action tokenizer
+    and action heads, which the paper re-initialises and then finetunes."""
+    trainable = _POLICY_PREFIXES + (ACTION_SPACE_PREFIXES if new_action_space else ())
     for name, p in model.named_parameters():
-        p.requires_grad_(name.startswith(_POLICY_PREFIXES))
+        p.requires_grad_(name.startswith(trainable))
+
+
+freeze_all_but_policy_head = freeze_encoder  # the former name
 
 
 def finetune(
@@ -170,7 +179,8 @@ def finetune(
     )
     facts = dataset_facts([data], layout)
     if cfg.freeze_encoder:
-        freeze_all_but_policy_head(model)
+        new_action_space = start_meta is not None and layout != start_meta.action_layout
+        freeze_encoder(model, new_action_space)
 
     dataset, train_cfg, _ = open_windows([data], model.config.context_len, cfg.train, layout=layout)
     auxiliary = None

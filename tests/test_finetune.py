@@ -290,3 +290,28 @@ def test_an_expert_missing_from_the_zoo_is_a_clear_error(tmp_path):
     with pytest.raises(FileNotFoundError, match="cartpole-balance"):  # lists the experts it has
         collect(CollectConfig(task="walker-walk", kind="expert", steps=250), tmp_path / "d")
     assert not (tmp_path / "d").exists()
+
+
+def test_freeze_encoder_on_a_new_action_space_trains_the_fresh_action_tokenizer(
+    checkpoint, tmp_path
+):
+    from smart_agents.finetune import build_model
+
+    data = write_synthetic(tmp_path / "d", "finger-spin", [40], size=SIZE)
+    cfg = FinetuneConfig(
+        task="finger-spin",
+        dataset=str(data),
+        checkpoint=str(checkpoint),
+        freeze_encoder=True,
+        eval_episodes=0,
+        train=_train(tmp_path / "run", steps=4, lr=1e-2),
+    )
+    render = {"image_size": SIZE, "camera_id": 0, "preset": "fast"}
+    start, _, _, _ = build_model(cfg, render, 250)  # the same seed draws the same fresh weights
+    tuned, _ = load_checkpoint(finetune(cfg).last)
+    pre, _ = load_checkpoint(checkpoint)
+    before, after = start.state_dict(), tuned.state_dict()
+    for name in ("action_tokenizer.proj.weight", "bc_head.weight"):
+        assert not torch.equal(after[name], before[name]), name  # re-initialised, then trained
+    for name in ("obs_tokenizer.proj.weight", "blocks.0.attn.qkv.weight", "pos_emb.weight"):
+        assert torch.equal(after[name], pre.state_dict()[name]), name  # frozen
