@@ -43,8 +43,10 @@ from smart_agents.train import (
 
 METHODS = ("bc", "rtg")
 DOWNSTREAM_EPOCHS = 20  # the paper's downstream epochs
-# Heads a finetuned model adds on top of a pretrained one (absent from pretrained checkpoints).
-_POLICY_PREFIXES = ("bc_head.", "rtg_head.", "rtg_embedding.")
+# Each policy head's modules (absent from a pretrained checkpoint, unless its pretraining
+# trained them: the reward-based ablation's RTG head and embedding).
+HEAD_PREFIXES = {"bc": ("bc_head.",), "rtg": ("rtg_head.", "rtg_embedding.")}
+_POLICY_PREFIXES = tuple(p for prefixes in HEAD_PREFIXES.values() for p in prefixes)
 # What `reinit_action_space` draws afresh besides the policy heads: a new action space's
 # tokenizer and action heads, which finetuning must then train.
 ACTION_SPACE_PREFIXES = ("action_tokenizer.", "inverse_head.", "masked_control_head.")
@@ -138,9 +140,15 @@ def build_model(
     torch.manual_seed(cfg.train.seed)
     model = ControlTransformer(dataclasses.replace(pretrained_cfg, policy_head=cfg.method))
     if state is not None:
-        # The pretrained weights, minus any old policy head; the new head starts fresh.
-        state = {k: v for k, v in state.items() if not k.startswith(_POLICY_PREFIXES)}
-        fresh = {k: v for k, v in model.state_dict().items() if k.startswith(_POLICY_PREFIXES)}
+        # The pretrained weights; a policy head starts fresh unless the checkpoint has this
+        # method's head (the reward-based ablation pretrains the RTG head and embedding) for
+        # the same action layout.
+        kept = HEAD_PREFIXES[cfg.method]
+        if reinit or pretrained_cfg.policy_head != cfg.method:
+            kept = ()
+        fresh_prefixes = tuple(p for p in _POLICY_PREFIXES if p not in kept)
+        state = {k: v for k, v in state.items() if not k.startswith(fresh_prefixes)}
+        fresh = {k: v for k, v in model.state_dict().items() if k.startswith(fresh_prefixes)}
         load_state_dict_strict(model, {**state, **fresh}, str(cfg.checkpoint))
     if reinit:
         model.reinit_action_space(layout.dim)

@@ -315,3 +315,38 @@ def test_freeze_encoder_on_a_new_action_space_trains_the_fresh_action_tokenizer(
         assert not torch.equal(after[name], before[name]), name  # re-initialised, then trained
     for name in ("obs_tokenizer.proj.weight", "blocks.0.attn.qkv.weight", "pos_emb.weight"):
         assert torch.equal(after[name], pre.state_dict()[name]), name  # frozen
+
+
+def test_rtg_finetuning_keeps_the_rtg_head_a_reward_based_checkpoint_pretrained(tmp_path):
+    from smart_agents.finetune import build_model
+
+    layout = ActionSpaceLayout.from_tasks(["cartpole-swingup"])
+    cfg = ControlTransformerConfig.preset(
+        "tiny", image_size=SIZE, action_dim=layout.dim, policy_head="rtg", reward_head=True
+    )
+    torch.manual_seed(7)
+    pre = ControlTransformer(cfg)
+    render = {"image_size": SIZE, "camera_id": 0, "preset": "fast"}
+    folder = save_checkpoint(
+        tmp_path / "reward-based", pre, CheckpointMeta(cfg, layout, ["cartpole-swingup"], render)
+    )
+    kept = ("rtg_head.weight", "rtg_head.bias", "rtg_embedding.0.weight", "reward_head.weight")
+
+    def start(task, method):
+        data = tmp_path / f"{task}-{method}"
+        write_synthetic(data, task, [40], size=SIZE)
+        ft = FinetuneConfig(
+            task=task, dataset=str(data), checkpoint=str(folder), method=method, train=_train(data)
+        )
+        return build_model(ft, render, 250)[0].state_dict()
+
+    rtg = start("cartpole-balance", "rtg")  # the same action layout
+    for name in kept:
+        assert torch.equal(rtg[name], pre.state_dict()[name]), name
+    bc = start("cartpole-balance", "bc")  # another head starts fresh
+    assert "rtg_head.weight" not in bc and "bc_head.weight" in bc
+    unseen = start("finger-spin", "rtg")  # a new action space: fresh policy head and embedding
+    assert unseen["rtg_head.weight"].shape[0] == 2
+    assert not torch.equal(
+        unseen["rtg_embedding.0.weight"], pre.state_dict()["rtg_embedding.0.weight"]
+    )
