@@ -43,6 +43,7 @@ from smart_agents.train import (
 
 METHODS = ("bc", "rtg")
 DOWNSTREAM_EPOCHS = 20  # the paper's downstream epochs
+EVAL_SEED = 1000  # evaluation episodes are seeded apart from the data's (every method's)
 # Each policy head's modules (absent from a pretrained checkpoint, unless its pretraining
 # trained them: the reward-based ablation's RTG head and embedding).
 HEAD_PREFIXES = {"bc": ("bc_head.",), "rtg": ("rtg_head.", "rtg_embedding.")}
@@ -66,7 +67,7 @@ class FinetuneConfig:
     auxiliary: bool = False  # add the pretraining terms as auxiliary losses
     eval_episodes: int = 10
     eval_envs: int = 2
-    eval_seed: int = 1000  # evaluation episodes are seeded apart from the data's
+    eval_seed: int = EVAL_SEED
     target_return: float | None = None  # RTG: default the task's expert score
     train: TrainConfig = field(default_factory=lambda: TrainConfig(epochs=DOWNSTREAM_EPOCHS))
 
@@ -274,13 +275,21 @@ def add_finetune(subparsers) -> None:
     p.add_argument("--preset", default="small", help="model preset without a checkpoint")
     p.add_argument("--freeze-encoder", action="store_true", help="train the policy head only")
     p.add_argument("--auxiliary", action="store_true", help="add SMART's pretraining terms")
-    p.add_argument(
-        "--eval-episodes", type=int, default=10, help="per epoch; 0 turns evaluation off"
-    )
-    p.add_argument("--eval-envs", type=int, default=2)
+    add_eval_arguments(p, FinetuneConfig.eval_episodes)
     p.add_argument("--target-return", type=float, default=None, help="RTG (default: expert score)")
     add_train_arguments(p, TrainConfig(epochs=DOWNSTREAM_EPOCHS))
     p.set_defaults(func=run_finetune)
+
+
+def add_eval_arguments(parser, episodes: int) -> None:
+    """How finetuning evaluates after each epoch (to keep the best one in ``best/``)."""
+    parser.add_argument(
+        "--eval-episodes", type=int, default=episodes, help="per epoch; 0 turns evaluation off"
+    )
+    parser.add_argument("--eval-envs", type=int, default=FinetuneConfig.eval_envs)
+    parser.add_argument(
+        "--eval-seed", type=int, default=EVAL_SEED, help="evaluation episode i is seeded seed + i"
+    )
 
 
 def run_finetune(args) -> int:
@@ -295,6 +304,7 @@ def run_finetune(args) -> int:
         auxiliary=args.auxiliary,
         eval_episodes=args.eval_episodes,
         eval_envs=args.eval_envs,
+        eval_seed=args.eval_seed,
         target_return=args.target_return,
         train=train_config_from_args(args),
     )

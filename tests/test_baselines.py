@@ -310,6 +310,36 @@ def test_dt_pretrain_then_finetune_on_a_new_domain(datasets, tmp_path):
     assert load_dt_checkpoint(scratch)[1].training["checkpoint"] is None
 
 
+def test_dt_and_smart_finetuning_pick_their_best_epoch_on_the_same_episodes(
+    datasets, tmp_path, monkeypatch
+):
+    """Both evaluate on the finetune config's eval_seed, not on the training seed."""
+    import smart_agents.evaluate
+    from smart_agents.finetune import FinetuneConfig, finetune
+
+    seeds = {}
+
+    def fake_evaluate(policy, task, n_episodes, num_envs, seed, *args, **kwargs):
+        seeds[type(policy).__name__] = seed
+        return EvalResult(policy.task, [1.0] * n_episodes, [1] * n_episodes, seed, num_envs, 0.0)
+
+    monkeypatch.setattr(smart_agents.evaluate, "evaluate", fake_evaluate)
+    train = train_cfg(tmp_path / "dt", steps=1, seed=3)
+    finetune_dt(
+        None, datasets["cartpole"], train, eval_episodes=1, model_preset="tiny", context_len=4
+    )
+    smart = FinetuneConfig(
+        task="cartpole-swingup",
+        dataset=str(datasets["cartpole"]),
+        model_preset="tiny",
+        eval_episodes=1,
+        train=train_cfg(tmp_path / "smart", steps=1, seed=3),
+    )
+    finetune(smart)
+    assert seeds == {"DTPolicy": smart.eval_seed, "SMARTPolicy": smart.eval_seed}
+    assert (tmp_path / "dt" / "best").is_dir()
+
+
 def test_dt_policy_runs_under_the_evaluation_code():
     model, meta = tiny_dt(tasks=("cartpole-balance",))
     policy = DTPolicy(model, meta)

@@ -30,7 +30,7 @@ from smart_agents.train import (
 
 def add_baseline(subparsers) -> None:
     """Register ``smart-agents baseline {dt-pretrain,dt-finetune,acl-pretrain,sb3,evaluate,table}``."""
-    from smart_agents.finetune import DOWNSTREAM_EPOCHS
+    from smart_agents.finetune import DOWNSTREAM_EPOCHS, add_eval_arguments
 
     p = subparsers.add_parser(
         "baseline",
@@ -54,10 +54,7 @@ def add_baseline(subparsers) -> None:
     src.add_argument("--checkpoint", help="a DT checkpoint folder (from dt-pretrain)")
     src.add_argument("--scratch", action="store_true", help="a randomly initialised DT")
     add_model_arguments(ft)
-    ft.add_argument(
-        "--eval-episodes", type=int, default=0, help="evaluate after each epoch (keeps best/)"
-    )
-    ft.add_argument("--eval-envs", type=int, default=2)
+    add_eval_arguments(ft, episodes=0)
     add_train_arguments(ft, TrainConfig(epochs=DOWNSTREAM_EPOCHS))
     ft.set_defaults(func=cmd_dt_finetune)
 
@@ -145,6 +142,7 @@ def cmd_dt_finetune(args) -> int:
             train_config_from_args(args),
             eval_episodes=args.eval_episodes,
             eval_envs=args.eval_envs,
+            eval_seed=args.eval_seed,
             model_preset=args.preset,
             model_overrides=parse_overrides(args.model, "--model"),
             context_len=args.context_len,

@@ -403,6 +403,7 @@ def finetune_dt(
     *,
     eval_episodes: int = 0,
     eval_envs: int = 2,
+    eval_seed: int | None = None,
     model_preset: str = "paper",
     model_overrides: dict[str, Any] | None = None,
     context_len: int = 30,
@@ -416,8 +417,12 @@ def finetune_dt(
     (:meth:`DecisionTransformer.reinit_action_space`). A checkpoint fixes the architecture and
     context length (``model_preset``, ``model_overrides`` and ``context_len`` are for
     ``checkpoint=None``). ``eval_episodes > 0`` evaluates after every epoch (unless
-    ``evaluator`` is given) and keeps the best epoch in ``best/``. Returns ``last/``.
+    ``evaluator`` is given) on episodes seeded from ``eval_seed`` (default: SMART
+    finetuning's, :data:`smart_agents.finetune.EVAL_SEED`) and keeps the best epoch in
+    ``best/``. Returns ``last/``.
     """
+    from smart_agents.finetune import EVAL_SEED
+
     train = train or TrainConfig()
     (data,) = open_datasets([dataset])
     spec = get_task(data.task)
@@ -465,8 +470,9 @@ def finetune_dt(
         },
     )
     if evaluator is None and eval_episodes > 0:
+        seed = EVAL_SEED if eval_seed is None else eval_seed
         evaluator = make_dt_evaluator(
-            meta, spec, n_episodes=eval_episodes, num_envs=eval_envs, seed=train.seed
+            meta, spec, n_episodes=eval_episodes, num_envs=eval_envs, seed=seed
         )
     title = "Decision Transformer (finetuned)" if checkpoint else "Decision Transformer (scratch)"
     trainer = Trainer(
