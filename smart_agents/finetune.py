@@ -4,8 +4,8 @@ From a pretrained checkpoint, or from scratch with the same architecture (the pa
 baseline: ``scratch=True`` keeps the checkpoint's config and draws fresh weights). Everything is
 finetuned by default (the paper found freezing works only on easy tasks); ``freeze_encoder``
 trains the policy head alone. A task whose domain the checkpoint's action layout lacks (an
-unseen domain) re-initialises the action tokenizer and the action heads for its action space.
-Evaluation runs after every epoch; ``best/`` keeps the best checkpoint by return, ``last/`` the
+unseen domain) re-initialises the action tokenizer and the action heads for its action space,
+which then train even with ``freeze_encoder``. Evaluation runs after every epoch; ``best/`` keeps the best checkpoint by return, ``last/`` the
 last.
 """
 
@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import shlex
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -22,23 +20,37 @@ from typing import Any
 import torch
 
 from smart_agents import hub
-from smart_agents.catalog import get_task
-from smart_agents.checkpoint import CheckpointMeta, load_checkpoint, load_state_dict_strict
+from smart_agents.catalog import TaskSpec, get_task
+from smart_agents.checkpoint import (
+    CheckpointMeta,
+    load_checkpoint,
+    load_state_dict_strict,
+    model_card,
+)
 from smart_agents.data.action_space import ActionSpaceError, ActionSpaceLayout
 from smart_agents.data.store import DatasetError, open_dataset
 from smart_agents.model import ControlTransformer, ControlTransformerConfig
 from smart_agents.objectives import ObjectiveConfig, PolicyObjective, PretrainObjective
-from smart_agents.pretrain import (
+from smart_agents.train import (
+    TrainConfig,
+    Trainer,
     add_train_arguments,
-    model_card,
+    command_line,
+    dataset_facts,
     open_windows,
     train_config_from_args,
 )
-from smart_agents.train import TrainConfig, Trainer
 
 METHODS = ("bc", "rtg")
-# Heads a finetuned model adds on top of a pretrained one (absent from pretrained checkpoints).
-_POLICY_PREFIXES = ("bc_head.", "rtg_head.", "rtg_embedding.")
+DOWNSTREAM_EPOCHS = 20  # the paper's downstream epochs
+EVAL_SEED = 1000  # evaluation episodes are seeded apart from the data's (every method's)
+# Each policy head's modules (absent from a pretrained checkpoint, unless its pretraining
+# trained them: the reward-based ablation's RTG head and embedding).
+HEAD_PREFIXES = {"bc": ("bc_head.",), "rtg": ("rtg_head.", "rtg_embedding.")}
+_POLICY_PREFIXES = tuple(p for prefixes in HEAD_PREFIXES.values() for p in prefixes)
+# What `reinit_action_space` draws afresh besides the policy heads: a new action space's
+# tokenizer and action heads, which finetuning must then train.
+ACTION_SPACE_PREFIXES = ("action_tokenizer.", "inverse_head.", "masked_control_head.")
 
 
 @dataclass
@@ -55,9 +67,9 @@ class FinetuneConfig:
     auxiliary: bool = False  # add the pretraining terms as auxiliary losses
     eval_episodes: int = 10
     eval_envs: int | None = None  # None: evaluate()'s default (many envs in this process)
-    eval_seed: int = 1000  # evaluation episodes are seeded apart from the data's
+    eval_seed: int = EVAL_SEED
     target_return: float | None = None  # RTG: default the task's expert score
-    train: TrainConfig = field(default_factory=lambda: TrainConfig(epochs=20))
+    train: TrainConfig = field(default_factory=lambda: TrainConfig(epochs=DOWNSTREAM_EPOCHS))
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -89,10 +101,16 @@ def _load_start(
 
 
 def build_model(
-    cfg: FinetuneConfig, dataset_render: dict[str, Any], episode_length: int
+    cfg: FinetuneConfig,
+    dataset_render: dict[str, Any],
+    episode_length: int,
+    spec: TaskSpec | None = None,
 ) -> tuple[ControlTransformer, ActionSpaceLayout, str, CheckpointMeta | None]:
-    """The model to finetune, with its policy head, in the action layout the task acts in."""
-    spec = get_task(cfg.task)
+    """The model to finetune, with its policy head, in the action layout the task acts in.
+
+    ``spec`` is ``cfg.task``'s catalog entry (looked up when not given).
+    """
+    spec = spec or get_task(cfg.task)
     state, start_meta, init = _load_start(cfg)
     if start_meta is None:
         layout = ActionSpaceLayout.from_tasks([spec.name])
@@ -123,18 +141,30 @@ def build_model(
     torch.manual_seed(cfg.train.seed)
     model = ControlTransformer(dataclasses.replace(pretrained_cfg, policy_head=cfg.method))
     if state is not None:
-        # The pretrained weights, minus any old policy head; the new head starts fresh.
-        state = {k: v for k, v in state.items() if not k.startswith(_POLICY_PREFIXES)}
-        fresh = {k: v for k, v in model.state_dict().items() if k.startswith(_POLICY_PREFIXES)}
+        # The pretrained weights; a policy head starts fresh unless the checkpoint has this
+        # method's head (the reward-based ablation pretrains the RTG head and embedding) for
+        # the same action layout.
+        kept = HEAD_PREFIXES[cfg.method]
+        if reinit or pretrained_cfg.policy_head != cfg.method:
+            kept = ()
+        fresh_prefixes = tuple(p for p in _POLICY_PREFIXES if p not in kept)
+        state = {k: v for k, v in state.items() if not k.startswith(fresh_prefixes)}
+        fresh = {k: v for k, v in model.state_dict().items() if k.startswith(fresh_prefixes)}
         load_state_dict_strict(model, {**state, **fresh}, str(cfg.checkpoint))
     if reinit:
         model.reinit_action_space(layout.dim)
     return model, layout, init, start_meta
 
 
-def freeze_all_but_policy_head(model: ControlTransformer) -> None:
+def freeze_encoder(model: ControlTransformer, new_action_space: bool = False) -> None:
+    """Train the policy head only; after a new action space also its fresh action tokenizer
+    and action heads, which the paper re-initialises and then finetunes."""
+    trainable = _POLICY_PREFIXES + (ACTION_SPACE_PREFIXES if new_action_space else ())
     for name, p in model.named_parameters():
-        p.requires_grad_(name.startswith(_POLICY_PREFIXES))
+        p.requires_grad_(name.startswith(trainable))
+
+
+freeze_all_but_policy_head = freeze_encoder  # the former name
 
 
 def finetune(
@@ -154,10 +184,12 @@ def finetune(
             cfg.dataset, "rewards", "RTG finetuning needs rewards, and this dataset's are all zero"
         )
     model, layout, init, start_meta = build_model(
-        cfg, dict(data.render), int(data.meta["episode_length"])
+        cfg, dict(data.render), int(data.meta["episode_length"]), spec
     )
+    facts = dataset_facts([data], layout)
     if cfg.freeze_encoder:
-        freeze_all_but_policy_head(model)
+        new_action_space = start_meta is not None and layout != start_meta.action_layout
+        freeze_encoder(model, new_action_space)
 
     dataset, train_cfg, _ = open_windows([data], model.config.context_len, cfg.train, layout=layout)
     auxiliary = None
@@ -167,8 +199,8 @@ def finetune(
         model=model.config,
         action_layout=layout,
         tasks=[spec.name],
-        render=dict(data.render),
-        action_repeat=int(data.meta["action_repeat"]),
+        render=facts.render,
+        action_repeat=facts.action_repeat,
         objectives=PolicyObjective(auxiliary).to_dict(),
         training={
             "kind": "finetune",
@@ -189,7 +221,7 @@ def finetune(
     evaluator = (
         make_evaluator(
             meta,
-            spec.name,
+            spec,
             n_episodes=cfg.eval_episodes,
             num_envs=cfg.eval_envs,
             seed=cfg.eval_seed,
@@ -199,6 +231,7 @@ def finetune(
         if cfg.eval_episodes > 0
         else None
     )
+    title = f"SMART {cfg.method.upper()} policy for {spec.name} ({init})"
     trainer = Trainer(
         model,
         PolicyObjective(auxiliary),
@@ -206,9 +239,7 @@ def finetune(
         train_cfg,
         meta,
         evaluator=evaluator,
-        card=lambda m: model_card(
-            m, f"SMART {cfg.method.upper()} policy for {spec.name} ({init})", command
-        ),
+        card=lambda m: model_card(m, title=title, command=command),
     )
     last = trainer.fit(resume=resume)
     best = Path(train_cfg.out_dir) / "best"
@@ -244,13 +275,23 @@ def add_finetune(subparsers) -> None:
     p.add_argument("--preset", default="small", help="model preset without a checkpoint")
     p.add_argument("--freeze-encoder", action="store_true", help="train the policy head only")
     p.add_argument("--auxiliary", action="store_true", help="add SMART's pretraining terms")
-    p.add_argument(
-        "--eval-episodes", type=int, default=10, help="per epoch; 0 turns evaluation off"
-    )
-    p.add_argument("--eval-envs", type=int, default=None, help="default: min(episodes, 25), in this process")
+    add_eval_arguments(p, FinetuneConfig.eval_episodes)
     p.add_argument("--target-return", type=float, default=None, help="RTG (default: expert score)")
-    add_train_arguments(p, TrainConfig(epochs=20))
+    add_train_arguments(p, TrainConfig(epochs=DOWNSTREAM_EPOCHS))
     p.set_defaults(func=run_finetune)
+
+
+def add_eval_arguments(parser, episodes: int) -> None:
+    """How finetuning evaluates after each epoch (to keep the best one in ``best/``)."""
+    parser.add_argument(
+        "--eval-episodes", type=int, default=episodes, help="per epoch; 0 turns evaluation off"
+    )
+    parser.add_argument(
+        "--eval-envs", type=int, default=FinetuneConfig.eval_envs, help="default: evaluate()'s"
+    )
+    parser.add_argument(
+        "--eval-seed", type=int, default=EVAL_SEED, help="evaluation episode i is seeded seed + i"
+    )
 
 
 def run_finetune(args) -> int:
@@ -265,12 +306,12 @@ def run_finetune(args) -> int:
         auxiliary=args.auxiliary,
         eval_episodes=args.eval_episodes,
         eval_envs=args.eval_envs,
+        eval_seed=args.eval_seed,
         target_return=args.target_return,
         train=train_config_from_args(args),
     )
-    command = "smart-agents " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     try:
-        result = finetune(cfg, resume=args.resume, command=command)
+        result = finetune(cfg, resume=args.resume, command=command_line())
     except KeyboardInterrupt as exc:
         print(exc)
         return 130

@@ -42,6 +42,7 @@ from smart_agents.checkpoint import CheckpointError, load_checkpoint
 from smart_agents.data.action_space import ActionSpaceLayout
 from smart_agents.evaluate import EvalResult, evaluate, write_results_json
 from smart_agents.model import ControlTransformer, ControlTransformerConfig
+from smart_agents.policy import PixelPolicy, Policy
 from smart_agents.train import TrainConfig
 
 S = 36  # the smallest frame both CNNs (ours and SB3's NatureCNN) take
@@ -309,9 +310,40 @@ def test_dt_pretrain_then_finetune_on_a_new_domain(datasets, tmp_path):
     assert load_dt_checkpoint(scratch)[1].training["checkpoint"] is None
 
 
+def test_dt_and_smart_finetuning_pick_their_best_epoch_on_the_same_episodes(
+    datasets, tmp_path, monkeypatch
+):
+    """Both evaluate on the finetune config's eval_seed, not on the training seed."""
+    import smart_agents.evaluate
+    from smart_agents.finetune import FinetuneConfig, finetune
+
+    seeds = {}
+
+    def fake_evaluate(policy, task, n_episodes, num_envs, seed, *args, **kwargs):
+        seeds[type(policy).__name__] = seed
+        return EvalResult(policy.task, [1.0] * n_episodes, [1] * n_episodes, seed, num_envs, 0.0)
+
+    monkeypatch.setattr(smart_agents.evaluate, "evaluate", fake_evaluate)
+    train = train_cfg(tmp_path / "dt", steps=1, seed=3)
+    finetune_dt(
+        None, datasets["cartpole"], train, eval_episodes=1, model_preset="tiny", context_len=4
+    )
+    smart = FinetuneConfig(
+        task="cartpole-swingup",
+        dataset=str(datasets["cartpole"]),
+        model_preset="tiny",
+        eval_episodes=1,
+        train=train_cfg(tmp_path / "smart", steps=1, seed=3),
+    )
+    finetune(smart)
+    assert seeds == {"DTPolicy": smart.eval_seed, "SMARTPolicy": smart.eval_seed}
+    assert (tmp_path / "dt" / "best").is_dir()
+
+
 def test_dt_policy_runs_under_the_evaluation_code():
     model, meta = tiny_dt(tasks=("cartpole-balance",))
     policy = DTPolicy(model, meta)
+    assert isinstance(policy, PixelPolicy) and isinstance(policy, Policy)
     result = evaluate(policy, n_episodes=2, num_envs=2, vectorization="sync", max_episode_steps=6)
     assert result.task == "cartpole-balance" and result.lengths == [6, 6]
     assert policy.return_to_go is not None and np.all(policy.return_to_go < 1000.0)
@@ -508,6 +540,7 @@ def test_sb3_cnn_policy_trains_saves_without_pickle_reloads_and_evaluates(tmp_pa
         assert not hasattr(model.replay_buffer, "next_observations")
 
     policy = load_sb3_policy(folder)
+    assert isinstance(policy, Policy)  # what evaluation drives
     rng = np.random.default_rng(0)
     obs = rng.integers(0, 256, (3, S, S, 3), dtype=np.uint8)
     expected, _ = model.predict(obs, deterministic=True)

@@ -126,8 +126,14 @@ def test_trainer_rejects_windows_beyond_the_start_step_table(tmp_path):
         model_preset="tiny",
         model_overrides={"max_timestep": 10},
         context_len=6,
-        train=TrainConfig(out_dir=str(tmp_path / "o"), epochs=1, steps_per_epoch=2,
-                          batch_size=2, num_workers=0, precision="fp32"),
+        train=TrainConfig(
+            out_dir=str(tmp_path / "o"),
+            epochs=1,
+            steps_per_epoch=2,
+            batch_size=2,
+            num_workers=0,
+            precision="fp32",
+        ),
     )
     with pytest.raises(ValueError, match="max_timestep=10"):
         pretrain(cfg)

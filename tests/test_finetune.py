@@ -290,3 +290,63 @@ def test_an_expert_missing_from_the_zoo_is_a_clear_error(tmp_path):
     with pytest.raises(FileNotFoundError, match="cartpole-balance"):  # lists the experts it has
         collect(CollectConfig(task="walker-walk", kind="expert", steps=250), tmp_path / "d")
     assert not (tmp_path / "d").exists()
+
+
+def test_freeze_encoder_on_a_new_action_space_trains_the_fresh_action_tokenizer(
+    checkpoint, tmp_path
+):
+    from smart_agents.finetune import build_model
+
+    data = write_synthetic(tmp_path / "d", "finger-spin", [40], size=SIZE)
+    cfg = FinetuneConfig(
+        task="finger-spin",
+        dataset=str(data),
+        checkpoint=str(checkpoint),
+        freeze_encoder=True,
+        eval_episodes=0,
+        train=_train(tmp_path / "run", steps=4, lr=1e-2),
+    )
+    render = {"image_size": SIZE, "camera_id": 0, "preset": "fast"}
+    start, _, _, _ = build_model(cfg, render, 250)  # the same seed draws the same fresh weights
+    tuned, _ = load_checkpoint(finetune(cfg).last)
+    pre, _ = load_checkpoint(checkpoint)
+    before, after = start.state_dict(), tuned.state_dict()
+    for name in ("action_tokenizer.proj.weight", "bc_head.weight"):
+        assert not torch.equal(after[name], before[name]), name  # re-initialised, then trained
+    for name in ("obs_tokenizer.proj.weight", "blocks.0.attn.qkv.weight", "pos_emb.weight"):
+        assert torch.equal(after[name], pre.state_dict()[name]), name  # frozen
+
+
+def test_rtg_finetuning_keeps_the_rtg_head_a_reward_based_checkpoint_pretrained(tmp_path):
+    from smart_agents.finetune import build_model
+
+    layout = ActionSpaceLayout.from_tasks(["cartpole-swingup"])
+    cfg = ControlTransformerConfig.preset(
+        "tiny", image_size=SIZE, action_dim=layout.dim, policy_head="rtg", reward_head=True
+    )
+    torch.manual_seed(7)
+    pre = ControlTransformer(cfg)
+    render = {"image_size": SIZE, "camera_id": 0, "preset": "fast"}
+    folder = save_checkpoint(
+        tmp_path / "reward-based", pre, CheckpointMeta(cfg, layout, ["cartpole-swingup"], render)
+    )
+    kept = ("rtg_head.weight", "rtg_head.bias", "rtg_embedding.0.weight", "reward_head.weight")
+
+    def start(task, method):
+        data = tmp_path / f"{task}-{method}"
+        write_synthetic(data, task, [40], size=SIZE)
+        ft = FinetuneConfig(
+            task=task, dataset=str(data), checkpoint=str(folder), method=method, train=_train(data)
+        )
+        return build_model(ft, render, 250)[0].state_dict()
+
+    rtg = start("cartpole-balance", "rtg")  # the same action layout
+    for name in kept:
+        assert torch.equal(rtg[name], pre.state_dict()[name]), name
+    bc = start("cartpole-balance", "bc")  # another head starts fresh
+    assert "rtg_head.weight" not in bc and "bc_head.weight" in bc
+    unseen = start("finger-spin", "rtg")  # a new action space: fresh policy head and embedding
+    assert unseen["rtg_head.weight"].shape[0] == 2
+    assert not torch.equal(
+        unseen["rtg_embedding.0.weight"], pre.state_dict()["rtg_embedding.0.weight"]
+    )
