@@ -278,10 +278,16 @@ def test_every_train_config_field_is_a_flag():
         "log_every": 2,
         "checkpoint_every": 9,
         "momentum_tau": 0.01,
+        "reuse_memory": False,
     }
     assert set(changed) == {f.name for f in dataclasses.fields(TrainConfig)}
-    argv = ["--out" if k == "out_dir" else "--" + k.replace("_", "-") for k in changed]
-    argv = [x for flag, value in zip(argv, changed.values()) for x in (flag, str(value))]
+    argv = []
+    for k, value in changed.items():
+        flag = "--out" if k == "out_dir" else "--" + k.replace("_", "-")
+        if isinstance(value, bool):  # booleans are --name / --no-name switches
+            argv.append(flag if value else "--no-" + flag[2:])
+        else:
+            argv += [flag, str(value)]
     assert train_config_from_args(parser.parse_args(argv)) == TrainConfig(**changed)
     with pytest.raises(SystemExit):
         parser.parse_args(["--out", "o", "--precision", "fp16"])
