@@ -1,7 +1,7 @@
 """Per-action latency of SMARTPolicy.predict against re-running the whole window, in one run.
 
-The model is the ``paper`` preset (d=256, 8 layers, 8 heads, context 30, 84x84 RGB frames, the
-17-dim action space of the five pretraining tasks, BC head; random weights: speed does not
+The model is the ``paper`` preset (d=256, 8 layers, 8 heads; ``--preset small``: d=128, 4 layers,
+4 heads, the zoo checkpoints' size), context 30, 84x84 RGB frames, the 17-dim action space of the five pretraining tasks, BC head; random weights: speed does not
 depend on them), acting in walker-walk on random frames. Every figure is taken with the context
 already full (30 steps in), at batch 1 and at batch 8:
 
@@ -14,10 +14,13 @@ already full (30 steps in), at batch 1 and at batch 8:
 - ``sb3_sac_cnn``: Stable-Baselines3 SAC ``CnnPolicy.predict`` on the same observation, for scale.
 
 Variants are timed in interleaved rounds, so load from other processes hits them alike; each
-figure is the median over its timed calls. ``--official-json`` takes the JSON line printed by the
-official model's peer script and adds ratios against its figures.
+figure is the median over its timed calls. With ``PEER_SMART_DIR`` (a git directory of
+github.com/microsoft/smart) the official model's full-window predict is timed in the same run, at
+the same size and thread count; ``--official-json`` takes its JSON line from an earlier run
+instead. Both add ratios against it (targets: 3x at batch 1, 5x per env at batch 8).
 
-Usage: python benchmarks/predict_latency.py [--steps 40] [--threads 1] [--official-json FILE]
+Usage: PEER_SMART_DIR=... python benchmarks/predict_latency.py [--preset small] [--steps 40]
+       [--threads 1] [--official-json FILE]
 Last line: one JSON object (``ms_per_action_batch1``, ``ms_per_env_batch8``, the speedups over
 the full-window re-run and whether they meet the targets, 3x and 5x; also the fastest call of
 each variant and the speedups between those, which other processes disturb least).
@@ -28,7 +31,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -45,11 +51,25 @@ TARGET_SPEEDUP_BATCH8 = 5.0
 BATCHES = (1, 8)
 
 
-def make_policies(seed: int) -> dict[tuple[str, int], SMARTPolicy]:
+# official_smart_step.py's size flags for each of our presets
+PEER_SIZES = {
+    "paper": ["--n-layer", "8", "--n-head", "8", "--n-embd", "256"],
+    "small": ["--n-layer", "4", "--n-head", "4", "--n-embd", "128"],
+}
+PEER_SCRIPT = (
+    Path(__file__).resolve().parent.parent.parent
+    / "shared"
+    / "tools"
+    / "peers"
+    / "official_smart_step.py"
+)
+
+
+def make_policies(seed: int, preset: str) -> dict[tuple[str, int], SMARTPolicy]:
     """One policy per (variant, batch size), all on the same weights."""
     torch.manual_seed(seed)
     layout = ActionSpaceLayout.from_tasks(PAPER_PRETRAIN_TASKS)
-    cfg = ControlTransformerConfig.preset("paper", action_dim=layout.dim, policy_head="bc")
+    cfg = ControlTransformerConfig.preset(preset, action_dim=layout.dim, policy_head="bc")
     model = ControlTransformer(cfg).eval()
     meta = CheckpointMeta(
         model=cfg,
@@ -80,7 +100,7 @@ def make_sb3_sac(image_size: int, action_dim: int):
 
 
 def bench(args) -> dict:
-    policies = make_policies(args.seed)
+    policies = make_policies(args.seed, args.preset)
     predictors = {**policies, **{("sb3_sac_cnn", n): make_sb3_sac(84, 6) for n in BATCHES}}
     rng = np.random.default_rng(args.seed)
     L = policies[("cached", 1)].context_len
@@ -102,7 +122,7 @@ def bench(args) -> dict:
     best = {key: 1000 * float(np.min(v)) for key, v in times.items()}
     cached = policies[("cached", 1)]
     out = {
-        "preset": "paper",
+        "preset": args.preset,
         "task": TASK,
         "params": cached.model.num_parameters(),
         "context_len": L,
@@ -135,9 +155,17 @@ def bench(args) -> dict:
     out["speedup_per_env_batch8_fastest_calls"] = round(
         best[("full_window", 8)] / best[("cached", 8)], 2
     )
+    official = None
     if args.official_json:
         with open(args.official_json) as f:
             official = json.loads(f.read().strip().splitlines()[-1])
+    elif os.environ.get("PEER_SMART_DIR") and PEER_SCRIPT.is_file():
+        # The peer at the same size and thread count, in this run.
+        cmd = [sys.executable, str(PEER_SCRIPT), *PEER_SIZES[args.preset]]
+        cmd += ["--threads", str(args.threads), "--steps", "2", "--batch", "8"]
+        done = subprocess.run(cmd, capture_output=True, text=True, check=True)
+        official = json.loads(done.stdout.strip().splitlines()[-1])
+    if official is not None:
         b1 = official["predict_ms_full_window"]
         b8 = official["predict_ms_per_env_full_window_batch8"]
         out["official_ms_per_action_batch1"] = b1
@@ -161,6 +189,7 @@ def main() -> None:
         "variant wait on the other processes)",
     )
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--preset", choices=sorted(PEER_SIZES), default="paper")
     ap.add_argument(
         "--official-json", default=None, help="output of the official model's peer script"
     )
@@ -168,7 +197,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     out = bench(args)
     print(
-        f"paper preset, {out['params']:,} params, context {out['context_len']}, "
+        f"{out['preset']} preset, {out['params']:,} params, context {out['context_len']}, "
         f"{out['threads']} thread(s), load {out['load_average_1min']:.2f}"
     )
     print(f"{'variant':<18}{'ms/action b=1':>15}{'ms/env b=8':>13}")
@@ -189,6 +218,14 @@ def main() -> None:
         f"{TARGET_SPEEDUP_BATCH1}x), {out['speedup_per_env_batch8']}x per env at batch 8 (target "
         f"{TARGET_SPEEDUP_BATCH8}x)"
     )
+    if "speedup_vs_official_batch1" in out:
+        print(
+            f"against the official model at the same size: {out['speedup_vs_official_batch1']}x "
+            f"at batch 1, {out['speedup_vs_official_per_env_batch8']}x per env at batch 8"
+        )
+        out["ratio"] = out["speedup_vs_official_batch1"]
+    else:
+        out["ratio"] = out["speedup_batch1"]
     print(json.dumps(out))
 
 

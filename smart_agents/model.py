@@ -190,7 +190,8 @@ class ObservationTokenizer(nn.Module):
         layers: list[nn.Module] = []
         channels = cfg.in_channels
         for out_channels, kernel, stride in CONV_LAYERS:
-            layers += [nn.Conv2d(channels, out_channels, kernel, stride=stride), nn.ReLU()]
+            # In place: a convolution does not keep its output for backward, so ReLU may reuse it.
+            layers += [nn.Conv2d(channels, out_channels, kernel, stride=stride), nn.ReLU(inplace=True)]
             channels = out_channels
         side = conv_output_size(cfg.image_size)
         self.convs = nn.Sequential(*layers)

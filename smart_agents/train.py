@@ -481,6 +481,28 @@ class Trainer:
                 self.best_return = result["return_mean"]
                 self.save_policy_checkpoint("best", {"best_epoch": epoch, "eval": result})
 
+    def train_step(
+        self, batch: dict[str, Tensor], progress: float
+    ) -> tuple[dict[str, Tensor], Tensor]:
+        """One optimisation step on ``batch`` at training ``progress`` in [0, 1]: the objective
+        under the precision's autocast, backward, clipping, AdamW, the schedule, then the EMA.
+        Returns the loss terms and the gradient norm (before clipping)."""
+        batch = {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
+        with torch.autocast(
+            self.device.type,
+            dtype=self.autocast_dtype or torch.float32,
+            enabled=self.autocast_dtype is not None,
+        ):
+            losses = self.loss_module(batch, progress, self.target_encoder, self.generator)
+        self.optimizer.zero_grad(set_to_none=True)
+        losses["loss"].backward()
+        grad_norm = nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.grad_clip)
+        self.optimizer.step()
+        self.schedule.step()
+        if self.target_encoder is not None:  # EMA after the optimizer step, training only
+            self.target_encoder.update_parameters(self.model.obs_tokenizer)
+        return losses, grad_norm
+
     def fit(self, resume: bool = False) -> Path:
         """Train to the end (or to a SIGTERM/SIGINT, after saving); returns the ``last/`` folder."""
         self.out.mkdir(parents=True, exist_ok=True)
@@ -504,21 +526,8 @@ class Trainer:
         )
         try:
             for batch in self._loader():
-                batch = {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
                 progress = self.step / self.total_steps
-                with torch.autocast(
-                    self.device.type,
-                    dtype=self.autocast_dtype or torch.float32,
-                    enabled=self.autocast_dtype is not None,
-                ):
-                    losses = self.loss_module(batch, progress, self.target_encoder, self.generator)
-                self.optimizer.zero_grad(set_to_none=True)
-                losses["loss"].backward()
-                grad_norm = nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.grad_clip)
-                self.optimizer.step()
-                self.schedule.step()
-                if self.target_encoder is not None:  # EMA after the optimizer step, training only
-                    self.target_encoder.update_parameters(self.model.obs_tokenizer)
+                losses, grad_norm = self.train_step(batch, progress)
                 self.step += 1
                 bar.update(1)
 
