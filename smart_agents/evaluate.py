@@ -367,6 +367,52 @@ def plot_returns_per_epoch(
     return path
 
 
+def read_csv_columns(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """A numeric CSV log (``log.csv``, ``val.csv``) as one float array per column."""
+    import csv
+
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    return {k: np.array([float(r[k]) for r in rows]) for k in (rows[0] if rows else {})}
+
+
+def plot_loss_curves(
+    train: Mapping[str, np.ndarray],
+    path: str | os.PathLike,
+    validation: Mapping[str, np.ndarray] | None = None,
+    *,
+    title: str | None = None,
+) -> Path:
+    """Each loss term against the step, training (solid) and held-out validation (dashed, the
+    same colour), one panel per term, log scale."""
+    terms = [k for k in train if k not in ("step", "epoch", "lr", "grad_norm", "k", "k_obs")]
+    fig, _ = _figure(4.0 * len(terms), 3.2)
+    fig.clear()
+    axes = fig.subplots(1, len(terms), squeeze=False)[0]
+    for ax, term in zip(axes, terms):
+        ax.plot(train["step"], train[term], linewidth=1, label="train")
+        if validation is not None and f"val_{term}" in validation:
+            ax.plot(
+                validation["step"],
+                validation[f"val_{term}"],
+                "--",
+                marker="o",
+                markersize=3,
+                label="validation",
+            )
+        ax.set_yscale("log")
+        ax.set_xlabel("step")
+        ax.set_title(term)
+        ax.grid(alpha=0.3)
+        ax.legend()
+    if title:
+        fig.suptitle(title)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    return path
+
+
 def plot_normalized_scores(
     results: Mapping[str, float], path: str | os.PathLike, *, title: str | None = None
 ) -> Path:

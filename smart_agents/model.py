@@ -191,7 +191,10 @@ class ObservationTokenizer(nn.Module):
         channels = cfg.in_channels
         for out_channels, kernel, stride in CONV_LAYERS:
             # In place: a convolution does not keep its output for backward, so ReLU may reuse it.
-            layers += [nn.Conv2d(channels, out_channels, kernel, stride=stride), nn.ReLU(inplace=True)]
+            layers += [
+                nn.Conv2d(channels, out_channels, kernel, stride=stride),
+                nn.ReLU(inplace=True),
+            ]
             channels = out_channels
         side = conv_output_size(cfg.image_size)
         self.convs = nn.Sequential(*layers)

@@ -23,6 +23,7 @@ from typing import Any
 import torch
 
 from smart_agents.checkpoint import CheckpointMeta, model_card
+from smart_agents.files import atomic_write_text
 from smart_agents.objectives import ObjectiveConfig, PretrainObjective
 from smart_agents.train import (
     Objective,
@@ -36,6 +37,7 @@ from smart_agents.train import (
     dataset_facts,
     model_config_for,
     open_datasets,
+    open_validation_windows,
     open_windows,
     parse_overrides,
     parse_weights,
@@ -166,6 +168,9 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, command: str | None = No
         objectives=options.to_dict() if smart_options else None,
         training=training,
     )
+    validation = open_validation_windows(
+        data, model_cfg.context_len, train, facts.layout, cfg.weights
+    )
     trainer = Trainer(
         model,
         objective,
@@ -173,8 +178,40 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, command: str | None = No
         train,
         meta,
         card=lambda m: model_card(m, title=method.title, command=command),
+        validation=validation,
     )
-    return trainer.fit(resume=resume)
+    last = trainer.fit(resume=resume)
+    if trainer.is_main:
+        add_loss_curves(last, Path(train.out_dir))
+    return last
+
+
+LOSS_CURVES = "loss_curves.png"
+
+
+def add_loss_curves(checkpoint: Path, run_dir: Path) -> Path | None:
+    """Plot the run's training (and validation) losses into the checkpoint folder and add them,
+    with the first and last values, to its model card."""
+    from smart_agents.evaluate import plot_loss_curves, read_csv_columns
+
+    log, val_log = run_dir / "log.csv", run_dir / "val.csv"
+    if not log.is_file():
+        return None
+    train = read_csv_columns(log)
+    val = read_csv_columns(val_log) if val_log.is_file() else None
+    path = plot_loss_curves(train, checkpoint / LOSS_CURVES, val, title=checkpoint.parent.name)
+    lines = ["", "## Loss curves", "", f"![loss curves]({LOSS_CURVES})", ""]
+    lines += ["| term | train, first | train, last | validation, first | validation, last |"]
+    lines += ["|---|---:|---:|---:|---:|"]
+    for term in (k for k in train if k.startswith(("loss", "forward", "inverse", "masked"))):
+        v = val.get(f"val_{term}") if val is not None else None
+        held = f"{v[0]:.4f} | {v[-1]:.4f}" if v is not None and len(v) else "- | -"
+        lines.append(f"| {term} | {train[term][0]:.4f} | {train[term][-1]:.4f} | {held} |")
+    card = checkpoint / "README.md"
+    text = card.read_text() if card.is_file() else ""
+    if "## Loss curves" not in text:
+        atomic_write_text(card, text.rstrip("\n") + "\n" + "\n".join(lines) + "\n")
+    return path
 
 
 def pretrain_with(

@@ -37,6 +37,7 @@ import signal
 import sys
 import time
 import typing
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -53,7 +54,7 @@ from tqdm.auto import tqdm
 from smart_agents.allocator import reuse_freed_memory
 from smart_agents.checkpoint import CheckpointMeta, save_checkpoint
 from smart_agents.data.action_space import ActionSpaceLayout
-from smart_agents.data.sampler import WindowDataset, collate
+from smart_agents.data.sampler import WindowDataset, collate, held_out_episodes
 from smart_agents.data.store import Dataset
 from smart_agents.files import atomic_write, replace_dir
 from smart_agents.model import ControlTransformer, dataclass_from_dict
@@ -90,6 +91,9 @@ class TrainConfig:
     # Keep freed memory for reuse instead of returning it to the OS (see smart_agents.allocator):
     # large per-step tensors then stop page-faulting in afresh every step.
     reuse_memory: bool = True
+    holdout: float = 0.0  # fraction of each dataset's episodes kept out of training
+    val_every: int = 0  # steps between validation losses on the held-out episodes (0: off)
+    val_batches: int = 4  # fixed batches of held-out windows each validation averages
 
     def __post_init__(self) -> None:
         if self.precision not in PRECISIONS:
@@ -229,6 +233,7 @@ class Trainer:
         meta: CheckpointMeta,
         evaluator: Evaluator | None = None,
         card: Callable[[CheckpointMeta], str] | None = None,
+        validation: WindowDataset | None = None,
     ):
         self.cfg = cfg
         self.device = resolve_device(cfg.device)
@@ -261,6 +266,8 @@ class Trainer:
         self.meta = meta
         self.evaluator = evaluator
         self.card = card
+        self.validation = validation
+        self._val_batches: list[dict[str, Tensor]] | None = None
 
         self.steps_per_epoch = cfg.steps_per_epoch or max(1, dataset.num_windows // cfg.batch_size)
         self.total_steps = cfg.epochs * self.steps_per_epoch
@@ -402,7 +409,7 @@ class Trainer:
 
     def _truncate_logs(self) -> None:
         """On resume, drop log rows written after the checkpoint we resume from."""
-        for name, key in (("log.csv", "step"), ("eval.csv", "step")):
+        for name, key in (("log.csv", "step"), ("eval.csv", "step"), ("val.csv", "step")):
             path = self.out / name
             if not path.is_file():
                 continue
@@ -503,6 +510,45 @@ class Trainer:
             self.target_encoder.update_parameters(self.model.obs_tokenizer)
         return losses, grad_norm
 
+    def validate(self) -> dict[str, float]:
+        """The objective on fixed batches of held-out windows: eval mode (no dropout), no
+        gradient, the mask sizes of the current progress and masks from a fixed generator, so
+        successive validations differ only by the weights."""
+        if self._val_batches is None:
+            n = self.cfg.val_batches * self.local_batch
+            windows = [self.validation[i] for i in range(min(n, len(self.validation)))]
+            self._val_batches = [
+                collate(windows[i : i + self.local_batch])
+                for i in range(0, len(windows), self.local_batch)
+            ]
+        progress = self.step / self.total_steps
+        generator = torch.Generator().manual_seed(self.cfg.seed)
+        totals: dict[str, float] = {}
+        self.model.eval()
+        with (
+            torch.no_grad(),
+            torch.autocast(
+                self.device.type,
+                dtype=self.autocast_dtype or torch.float32,
+                enabled=self.autocast_dtype is not None,
+            ),
+        ):
+            for batch in self._val_batches:
+                batch = {k: v.to(self.device) for k, v in batch.items()}
+                losses = self.objective(self.model, batch, progress, self.target_encoder, generator)
+                for k, v in losses.items():
+                    totals[k] = totals.get(k, 0.0) + float(v) / len(self._val_batches)
+        self.model.train()
+        return totals
+
+    def _log_validation(self) -> None:
+        losses = self.validate()
+        row = {"step": float(self.step), "epoch": self.step / self.steps_per_epoch}
+        row.update({f"val_{k}": v for k, v in losses.items()})
+        self._append_csv(self.out / "val.csv", row)
+        for k, v in losses.items():
+            self.writer.add_scalar(f"val/{k}", v, self.step)
+
     def fit(self, resume: bool = False) -> Path:
         """Train to the end (or to a SIGTERM/SIGINT, after saving); returns the ``last/`` folder."""
         self.out.mkdir(parents=True, exist_ok=True)
@@ -550,6 +596,13 @@ class Trainer:
                             if k != "step":
                                 self.writer.add_scalar(f"train/{k}", v, self.step)
                         bar.set_postfix({k: f"{float(v.detach()):.4f}" for k, v in losses.items()})
+                validating = self.validation is not None and self.cfg.val_every > 0
+                if (
+                    validating
+                    and self.is_main
+                    and (self.step % self.cfg.val_every == 0 or self.step == self.total_steps)
+                ):
+                    self._log_validation()
                 if self.evaluator is not None and self.step % self.steps_per_epoch == 0:
                     self._evaluate(self.step // self.steps_per_epoch - 1)
                 if self.step % self.cfg.checkpoint_every == 0:
@@ -686,8 +739,41 @@ def open_windows(
         world_size=world_size,
         epoch_size=train.epochs * steps_per_epoch * train.batch_size,
         verify=False,
+        holdout=train.holdout,
     )
     return dataset, train, probe.num_windows
+
+
+def open_validation_windows(
+    datasets: Sequence[str | os.PathLike | Dataset],
+    context_len: int,
+    train: TrainConfig,
+    layout: ActionSpaceLayout,
+    weights: str | Sequence[float] | None = None,
+) -> WindowDataset | None:
+    """Windows of the episodes ``train.holdout`` keeps out of :func:`open_windows`' training
+    windows (None without a holdout), drawn as training draws them."""
+    if train.holdout <= 0.0:
+        return None
+    opened = [d if isinstance(d, Dataset) else Dataset(d, verify=False) for d in datasets]
+    if not any(held_out_episodes(d.task, d.num_episodes, train.holdout).any() for d in opened):
+        warnings.warn(
+            f"holdout={train.holdout}: no dataset has the two episodes it takes to hold one out; "
+            "training without a validation loss",
+            stacklevel=2,
+        )
+        return None
+    return WindowDataset(
+        opened,
+        context_len=context_len,
+        weights=weights,
+        layout=layout,
+        seed=train.seed + 1,
+        epoch_size=train.val_batches * train.batch_size,
+        verify=False,
+        holdout=train.holdout,
+        split="validation",
+    )
 
 
 # -- command line --------------------------------------------------------------------------
@@ -696,6 +782,8 @@ def open_windows(
 _FLAG_NAMES = {"out_dir": ("--out", "--out-dir")}
 _FLAG_HELP = {
     "out_dir": "output folder (checkpoints, logs)",
+    "holdout": "fraction of each dataset's episodes held out for the validation loss",
+    "val_every": "steps between validation losses (0: none)",
     "steps_per_epoch": "default: windows // batch size",
     "batch_size": "global batch over all ranks",
     "precision": "auto: bf16 where the hardware has it",

@@ -11,6 +11,7 @@ from __future__ import annotations
 import csv
 import math
 
+import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
@@ -137,3 +138,36 @@ def test_trainer_rejects_windows_beyond_the_start_step_table(tmp_path):
     )
     with pytest.raises(ValueError, match="max_timestep=10"):
         pretrain(cfg)
+
+
+def test_holdout_splits_episodes_and_pretraining_logs_a_validation_loss(tmp_path):
+    from smart_agents.data.sampler import WindowDataset, held_out_episodes
+    from smart_agents.evaluate import read_csv_columns
+
+    lengths = [20, 22, 24, 26, 28, 30, 32, 34, 36, 38]
+    data = [str(write_synthetic(tmp_path / "d", "walker-walk", lengths, size=SIZE))]
+    held = held_out_episodes("walker-walk", len(lengths), 0.2)
+    assert held.sum() == 2 and np.array_equal(held, held_out_episodes("walker-walk", 10, 0.2))
+    train = WindowDataset(data, context_len=6, holdout=0.2, epoch_size=200)
+    val = WindowDataset(data, context_len=6, holdout=0.2, split="validation", epoch_size=200)
+    windows = np.array([n - 6 + 1 for n in lengths])
+    assert train.num_windows == windows[~held].sum() and val.num_windows == windows[held].sum()
+    # Frames encode the episode (channel 1): the two splits never share an episode.
+    episodes = lambda ds: {int(ds[i]["obs"][0, 1, 0, 0]) for i in range(200)}  # noqa: E731
+    assert episodes(val) == set(np.flatnonzero(held).tolist())
+    assert not episodes(train) & episodes(val)
+
+    cfg = PretrainConfig(
+        datasets=data,
+        model_preset="tiny",
+        context_len=6,
+        train=TrainConfig(out_dir=str(tmp_path / "run"), epochs=1, steps_per_epoch=12,
+                          batch_size=4, num_workers=0, precision="fp32", log_every=2,
+                          holdout=0.2, val_every=4, val_batches=2, threads=1),
+    )
+    last = pretrain(cfg)
+    val_log = read_csv_columns(tmp_path / "run" / "val.csv")
+    assert val_log["step"].tolist() == [4.0, 8.0, 12.0]
+    assert {"val_loss", "val_forward", "val_inverse", "val_masked_control"} <= set(val_log)
+    assert (last / "loss_curves.png").stat().st_size > 0
+    assert "## Loss curves" in (last / "README.md").read_text()

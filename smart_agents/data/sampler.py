@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import os
+import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -33,6 +34,22 @@ PAPER_STEPS_PER_LEARNER = {"cartpole": 40_000, "walker": 90_000}
 PAPER_DEFAULT_STEPS_PER_LEARNER = 80_000
 
 BATCH_KEYS = ("obs", "actions", "action_mask", "rewards", "rtg", "timestep", "task_id")
+
+
+SPLITS = ("train", "validation")
+
+
+def held_out_episodes(task: str, num_episodes: int, fraction: float) -> np.ndarray:
+    """Bool mask of the episodes a dataset holds out for validation: a ``fraction`` of them
+    (at least one, never all), drawn by a generator seeded from the task name, so every run and
+    every rank holds out the same ones."""
+    held = np.zeros(num_episodes, dtype=bool)
+    if fraction <= 0.0 or num_episodes < 2:
+        return held
+    k = min(num_episodes - 1, max(1, round(fraction * num_episodes)))
+    rng = np.random.default_rng(zlib.crc32(task.encode()))
+    held[rng.choice(num_episodes, size=k, replace=False)] = True
+    return held
 
 
 def paper_weights(task_names: Sequence[str]) -> np.ndarray:
@@ -99,11 +116,20 @@ class WindowDataset(torch.utils.data.Dataset):
         world_size: int = 1,
         epoch_size: int | None = None,
         verify: bool = True,
+        holdout: float = 0.0,
+        split: str = "train",
     ):
         if not datasets:
             raise ValueError("WindowDataset needs at least one dataset")
         if context_len < 1:
             raise ValueError(f"context_len must be >= 1, got {context_len}")
+        if not 0.0 <= holdout < 1.0:
+            raise ValueError(f"holdout must be in [0, 1), got {holdout}")
+        if split not in SPLITS:
+            raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+        if split == "validation" and holdout == 0.0:
+            raise ValueError("split='validation' needs holdout > 0")
+        self.holdout, self.split = float(holdout), split
         if not 0 <= rank < world_size:
             raise ValueError(f"rank must be in [0, world_size={world_size}), got {rank}")
         self.context_len = int(context_len)
@@ -187,6 +213,10 @@ class WindowDataset(torch.utils.data.Dataset):
             rtg.append(return_to_go(np.asarray(chunk.array("rewards")), lengths))
         ep_len_all = np.concatenate(ep_len) if ep_len else np.zeros(0, np.int64)
         windows = np.maximum(ep_len_all - self.context_len + 1, 0)
+        if self.holdout > 0.0:
+            held = held_out_episodes(d.task, len(ep_len_all), self.holdout)
+            # An episode outside this split keeps its place but yields no windows.
+            windows[~held if self.split == "validation" else held] = 0
         return _Source(
             dataset=d,
             task_id=self.task_names.index(d.task),

@@ -1,0 +1,282 @@
+"""Make the zoo: the experts, the datasets, and the pretrained smart-exploratory and smart-random.
+
+Every stage is resumable and skips what is finished, so the same command carries the work on
+after a kill, in a later session or on a fresh machine:
+
+1. ``experts``: a state-based SAC expert per task (``smart-agents expert train``), into
+   ``zoo/experts/<task>/``; its learner's replay is kept in ``data/learners/<task>/replay`` and
+   its Sampled Replay selection (a random 10% of the replay's episodes, for RTG) in
+   ``data/learners/<task>``. The selection's states, actions and rewards (a few MB, unrendered)
+   are copied to ``zoo/data/sampled-replay/<task>`` to be committed: they come from an hour of
+   SAC, while pixels re-render from them in minutes.
+2. ``exploratory`` (pretraining tasks): the first ``--exploratory-steps`` steps of two SAC
+   learners, seed 0 cut from the expert's own replay and seed 1 run for that long, rendered;
+3. ``random`` (pretraining tasks): as many steps of uniform random actions, rendered;
+4. ``demos``: ``--demo-episodes`` episodes of each task's expert, rendered (BC data);
+5. ``replay``: the committed Sampled Replay selection, rendered into ``data/replay/<task>``;
+6. ``pretrain``: ``smart-exploratory`` on the Exploratory data and ``smart-random`` on the
+   Random data of the five pretraining tasks, the same recipe for both (the ``small`` preset,
+   ``--pretrain-steps`` steps of batch 64 with the paper's mixture weights and 10 curriculum
+   epochs, 5% of each dataset's episodes held out for a validation loss), in ``runs/<name>``
+   (resumed where a killed run left it), then copied into ``zoo/<name>`` and registered.
+   The small preset because it fits the budget: its step is 0.98 s at batch 64 here, so 8,000
+   steps (15.4M window-frames, 10x the first smart-exploratory) take ~2.2 hours; the paper
+   preset's 1.42 s at batch 32 would take ~6.3 hours at batch 64.
+
+Each finished dataset gets a data card in ``zoo/data/cards/<kind>-<task>.json`` (steps,
+episodes, returns, bytes, the sha256 of its ``meta.json`` (which lists every chunk's sha256),
+the command and the wall time); ``zoo/data/README.md`` tabulates them.
+
+    python examples/build_zoo.py                          # everything, in order
+    python examples/build_zoo.py --stages experts --tasks walker-walk finger-spin
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import shutil
+import time
+from pathlib import Path
+
+from smart_agents import zoo as zoo_registry
+from smart_agents.catalog import PAPER_PRETRAIN_TASKS, get_task
+from smart_agents.data import CollectConfig, collect, derive_dataset, open_dataset
+from smart_agents.data.experts import default_expert_dir, train_expert
+from smart_agents.data.render import render_dataset
+from smart_agents.files import atomic_write_json, atomic_write_text
+from smart_agents.pretrain import PretrainConfig, pretrain
+from smart_agents.resources import zoo_dir
+from smart_agents.train import TrainConfig
+
+# The ten tasks of the paper's comparison: five pretraining tasks, three unseen tasks, two
+# unseen domains.
+PAPER_TASKS = (
+    *PAPER_PRETRAIN_TASKS,
+    "cartpole-balance",
+    "hopper-stand",
+    "walker-walk",
+    "pendulum-swingup",
+    "finger-spin",
+)
+STAGES = ("experts", "exploratory", "random", "demos", "replay", "pretrain")
+EXPLORATORY_STEPS = 50_000  # per learner; two learners per task: 100K steps per task
+DEMO_EPISODES = 20
+PRETRAIN_STEPS = 8_000  # x batch 64 x 30 frames = 15.4M window-frames
+PRETRAINED = {  # zoo name: (dataset kind, description)
+    "smart-exploratory": (
+        "exploratory",
+        "SMART pretrained reward-free on Exploratory data (two SAC learners' first steps) of "
+        "the five pretraining tasks",
+    ),
+    "smart-random": (
+        "random",
+        "SMART pretrained reward-free on uniform-random-action data of the five pretraining tasks",
+    ),
+}
+EPISODE_STEPS = 250  # agent steps per episode at action repeat 4
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--stages", nargs="+", choices=STAGES, default=list(STAGES))
+    p.add_argument("--tasks", nargs="+", default=list(PAPER_TASKS))
+    p.add_argument("--data", default="data", help="where the rendered datasets go")
+    p.add_argument("--zoo", default=str(zoo_dir()), help="where experts and data cards go")
+    p.add_argument("--exploratory-steps", type=int, default=EXPLORATORY_STEPS)
+    p.add_argument("--demo-episodes", type=int, default=DEMO_EPISODES)
+    p.add_argument(
+        "--expert-steps", type=int, default=None, help="default: per task (about 1 CPU hour)"
+    )
+    p.add_argument("--pretrain-steps", type=int, default=PRETRAIN_STEPS)
+    p.add_argument("--preset", default="small", help="pretraining model preset")
+    p.add_argument("--runs", default="runs", help="where pretraining runs keep their state")
+    return p.parse_args(argv)
+
+
+def data_card(kind: str, path: Path, command: str, wall_s: float | None) -> dict:
+    ds = open_dataset(path, verify=True)
+    returns = ds.episode_returns
+    return {
+        "name": f"{kind}-{ds.task}",
+        "kind": kind,
+        "task": ds.task,
+        "episodes": ds.num_episodes,
+        "steps": ds.num_steps,
+        "return_mean": round(float(returns.mean()), 2),
+        "return_std": round(float(returns.std()), 2),
+        "return_min": round(float(returns.min()), 2),
+        "return_max": round(float(returns.max()), 2),
+        "bytes": int(sum(ds.nbytes().values())),
+        "rendered": ds.rendered,
+        "render": ds.render,
+        "behavior": ds.meta["behavior"],
+        "meta_sha256": hashlib.sha256((ds.path / "meta.json").read_bytes()).hexdigest(),
+        "command": command,
+        "wall_time_s": None if wall_s is None else round(wall_s, 1),
+    }
+
+
+def write_card(zoo: Path, card: dict) -> None:
+    cards = zoo / "data" / "cards"
+    cards.mkdir(parents=True, exist_ok=True)
+    old = cards / f"{card['name']}.json"
+    if card["wall_time_s"] is None and old.is_file():  # resumed and already finished
+        card["wall_time_s"] = json.loads(old.read_text())["wall_time_s"]
+    atomic_write_json(old, card)
+    rows = [json.loads(f.read_text()) for f in sorted(cards.glob("*.json"))]
+    lines = [
+        "# Data cards",
+        "",
+        "The datasets behind the zoo's checkpoints and the paper table, made by",
+        "`python examples/build_zoo.py` (pixels are not committed: they regenerate from the",
+        "commands below; `sampled-replay/` holds the Sampled Replay selections' states).",
+        "",
+        "| dataset | episodes | steps | return (mean ± std) | min / max | MiB | wall time | command |",
+        "|---|---:|---:|---:|---:|---:|---:|---|",
+    ]
+    for r in rows:
+        wall = "-" if r["wall_time_s"] is None else f"{r['wall_time_s'] / 60:.1f} min"
+        lines.append(
+            f"| {r['name']} | {r['episodes']} | {r['steps']:,} | {r['return_mean']:.1f} ± "
+            f"{r['return_std']:.1f} | {r['return_min']:.1f} / {r['return_max']:.1f} | "
+            f"{r['bytes'] / 2**20:.1f} | {wall} | `{r['command']}` |"
+        )
+    atomic_write_text(zoo / "data" / "README.md", "\n".join(lines) + "\n")
+
+
+def finished(path: Path) -> bool:
+    """A complete, rendered dataset is there."""
+    meta = path / "meta.json"
+    if not meta.is_file() or not json.loads(meta.read_text()).get("complete"):
+        return False
+    return open_dataset(path, verify=False).rendered
+
+
+def ensure(path: Path, make, *args) -> float | None:
+    """Run ``make(*args)`` unless ``path`` is finished; its wall time, or None if it was."""
+    if finished(path):
+        return None
+    t0 = time.perf_counter()
+    make(*args)
+    return time.perf_counter() - t0
+
+
+def cut_exploratory(replay: Path, out: Path, steps: int) -> None:
+    render_dataset(derive_dataset(replay, out, "exploratory", steps=steps))
+
+
+def render_copy(source: Path, out: Path) -> None:
+    if not out.exists():
+        shutil.copytree(source, out)
+    render_dataset(out)
+
+
+def pretrain_checkpoint(name: str, args, data: Path, zoo: Path) -> Path:
+    kind, description = PRETRAINED[name]
+    datasets = sorted(
+        str(p)
+        for task in PAPER_PRETRAIN_TASKS
+        for p in (data / kind).glob(f"{task}*")
+        if finished(p)
+    )
+    if not datasets:
+        raise FileNotFoundError(f"no finished {kind} datasets under {data / kind}: run that stage")
+    steps, epochs = args.pretrain_steps, 10
+    train = TrainConfig(
+        out_dir=str(Path(args.runs) / name),
+        epochs=epochs,
+        steps_per_epoch=max(1, steps // epochs),
+        batch_size=64,
+        holdout=0.05,
+        val_every=max(1, steps // 40),
+        checkpoint_every=100,
+        log_every=20,
+    )
+    cfg = PretrainConfig(datasets=datasets, model_preset=args.preset, weights="paper", train=train)
+    command = "python examples/build_zoo.py --stages pretrain"
+    last = pretrain(cfg, resume=True, command=command)
+    folder = zoo / name
+    if folder.exists():
+        shutil.rmtree(folder)
+    shutil.copytree(last, folder)
+    if not own_zoo(zoo):
+        steps_done = json.loads((last / "config.json").read_text())["training"]["steps"]
+        zoo_registry.register(
+            name, folder, f"{description} ({args.preset} preset, {steps_done} steps of batch 64)"
+        )
+    return folder
+
+
+def own_zoo(zoo: Path) -> bool:
+    """Whether ``zoo`` is another folder than the package's zoo (e.g. a smoke run)."""
+    return zoo.resolve() != zoo_dir().resolve()
+
+
+def main(argv=None) -> None:
+    args = parse_args(argv)
+    data, zoo = Path(args.data), Path(args.zoo)
+    tasks = [get_task(t).name for t in args.tasks]
+    n = args.exploratory_steps
+
+    for stage in (s for s in STAGES if s in args.stages):
+        if stage == "pretrain":
+            for name in PRETRAINED:
+                print(f"pretrain {name}: {pretrain_checkpoint(name, args, data, zoo)}")
+            continue
+        per_task = (
+            tasks
+            if stage in ("experts", "demos", "replay")
+            else [t for t in tasks if t in PAPER_PRETRAIN_TASKS]
+        )
+        for task in per_task:
+            expert_dir = zoo / "experts" / task if own_zoo(zoo) else default_expert_dir(task)
+            learner = data / "learners" / task
+            kept = zoo / "data" / "sampled-replay" / task
+            if stage == "experts":
+                train_expert(task, steps=args.expert_steps, out=expert_dir, replay_dir=learner)
+                if not (kept / "meta.json").is_file():  # an hour of SAC made these states
+                    shutil.copytree(learner, kept, ignore=shutil.ignore_patterns("replay"))
+                print(f"expert {task}: {expert_dir}")
+                continue
+            if stage == "exploratory":
+                out = data / "exploratory" / f"{task}-seed0"
+                replay = learner / "replay"
+                wall = ensure(out, cut_exploratory, replay, out, n)
+                cmd = (
+                    f"smart-agents datasets derive {replay} {out} --select exploratory --steps {n}"
+                )
+                write_card(zoo, data_card("exploratory-seed0", out, cmd, wall))
+                out = data / "exploratory" / f"{task}-seed1"
+                config = CollectConfig(
+                    task, kind="learner", select="exploratory", steps=n, seed=1, seeds=1
+                )
+                wall = ensure(out, collect, config, out)
+                cmd = (
+                    f"smart-agents collect {task} --kind learner --select exploratory "
+                    f"--steps {n} --seed 1 --seeds 1 --out {out}"
+                )
+                write_card(zoo, data_card("exploratory-seed1", out, cmd, wall))
+            elif stage == "random":
+                out, steps = data / "random" / task, 2 * n  # as many as the two learners' steps
+                config = CollectConfig(task, kind="random", steps=steps)
+                wall = ensure(out, collect, config, out)
+                cmd = f"smart-agents collect {task} --kind random --steps {steps} --out {out}"
+                write_card(zoo, data_card("random", out, cmd, wall))
+            elif stage == "demos":
+                out, steps = data / "demos" / task, args.demo_episodes * EPISODE_STEPS
+                config = CollectConfig(task, kind="expert", steps=steps, expert_dir=str(expert_dir))
+                wall = ensure(out, collect, config, out)
+                cmd = f"smart-agents collect {task} --kind expert --steps {steps} --out {out}"
+                write_card(zoo, data_card("expert-demos", out, cmd, wall))
+            elif stage == "replay":
+                out = data / "replay" / task
+                wall = ensure(out, render_copy, kept, out)
+                cmd = f"cp -r zoo/data/sampled-replay/{task} {out}; smart-agents datasets render {out}"
+                write_card(zoo, data_card("sampled-replay", out, cmd, wall))
+            print(f"{stage} {task}: {out}")
+
+
+if __name__ == "__main__":
+    main()
