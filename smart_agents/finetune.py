@@ -37,6 +37,7 @@ from smart_agents.train import (
     add_train_arguments,
     command_line,
     dataset_facts,
+    open_validation_windows,
     open_windows,
     train_config_from_args,
 )
@@ -69,6 +70,10 @@ class FinetuneConfig:
     eval_envs: int | None = None  # None: evaluate()'s default (many envs in this process)
     eval_seed: int = EVAL_SEED
     target_return: float | None = None  # RTG: default the task's expert score
+    # The recipe's knobs (the same for Scratch and pretrained starts): the pretrained body's
+    # learning rate as a fraction of the new head's, and random-shift augmentation in pixels.
+    body_lr_scale: float = 1.0
+    augment_shift: int = 0
     train: TrainConfig = field(default_factory=lambda: TrainConfig(epochs=DOWNSTREAM_EPOCHS))
 
     def __post_init__(self) -> None:
@@ -192,6 +197,7 @@ def finetune(
         freeze_encoder(model, new_action_space)
 
     dataset, train_cfg, _ = open_windows([data], model.config.context_len, cfg.train, layout=layout)
+    validation = open_validation_windows([data], model.config.context_len, train_cfg, layout)
     auxiliary = None
     if cfg.auxiliary:
         auxiliary = PretrainObjective(ObjectiveConfig(), train_cfg.epochs, model.config.context_len)
@@ -211,6 +217,8 @@ def finetune(
             "dataset_episodes": data.num_episodes,
             "dataset_steps": data.num_steps,
             "freeze_encoder": cfg.freeze_encoder,
+            "body_lr_scale": cfg.body_lr_scale,
+            "augment_shift": cfg.augment_shift,
             "auxiliary": cfg.auxiliary,
             "seed": cfg.train.seed,
             "pretrained": start_meta.training
@@ -232,14 +240,20 @@ def finetune(
         else None
     )
     title = f"SMART {cfg.method.upper()} policy for {spec.name} ({init})"
+    # Only a pretrained body trains slower: from scratch every weight is new.
+    body_scale = cfg.body_lr_scale if init == "pretrained" else 1.0
+    new_space = start_meta is not None and layout != start_meta.action_layout
+    fresh = HEAD_PREFIXES[cfg.method] + (ACTION_SPACE_PREFIXES if new_space else ())
     trainer = Trainer(
         model,
-        PolicyObjective(auxiliary),
+        PolicyObjective(auxiliary, shift=cfg.augment_shift),
         dataset,
         train_cfg,
         meta,
         evaluator=evaluator,
         card=lambda m: model_card(m, title=title, command=command),
+        validation=validation,
+        lr_scale=lambda name: 1.0 if name.startswith(fresh) else body_scale,
     )
     last = trainer.fit(resume=resume)
     best = Path(train_cfg.out_dir) / "best"
@@ -277,6 +291,18 @@ def add_finetune(subparsers) -> None:
     p.add_argument("--auxiliary", action="store_true", help="add SMART's pretraining terms")
     add_eval_arguments(p, FinetuneConfig.eval_episodes)
     p.add_argument("--target-return", type=float, default=None, help="RTG (default: expert score)")
+    p.add_argument(
+        "--body-lr-scale",
+        type=float,
+        default=FinetuneConfig.body_lr_scale,
+        help="a pretrained body's learning rate as a fraction of the new head's",
+    )
+    p.add_argument(
+        "--augment-shift",
+        type=int,
+        default=FinetuneConfig.augment_shift,
+        help="random-shift augmentation of the frames, in pixels (0: none)",
+    )
     add_train_arguments(p, TrainConfig(epochs=DOWNSTREAM_EPOCHS))
     p.set_defaults(func=run_finetune)
 
@@ -306,6 +332,8 @@ def run_finetune(args) -> int:
         auxiliary=args.auxiliary,
         eval_episodes=args.eval_episodes,
         eval_envs=args.eval_envs,
+        body_lr_scale=args.body_lr_scale,
+        augment_shift=args.augment_shift,
         eval_seed=args.eval_seed,
         target_return=args.target_return,
         train=train_config_from_args(args),

@@ -255,6 +255,19 @@ def reward_loss(head: nn.Module, hidden: Tensor, rewards: Tensor) -> Tensor:
     return F.mse_loss(pred.float(), rewards.float())
 
 
+def random_shift(frames: Tensor, pad: int, generator: torch.Generator | None = None) -> Tensor:
+    """Shift each window's frames by one random offset of up to ``pad`` pixels each way (edges
+    replicated), as pixel-based RL and BC augment (DrQ). uint8 (B, L, C, H, W) in and out; one
+    offset per window keeps its frames consistent with each other and with its actions."""
+    if pad <= 0:
+        return frames
+    B, L, C, H, W = frames.shape
+    padded = F.pad(frames.reshape(B, L * C, H, W).float(), (pad,) * 4, mode="replicate")
+    offsets = torch.randint(0, 2 * pad + 1, (B, 2), generator=generator).tolist()
+    out = torch.stack([padded[i, :, y : y + H, x : x + W] for i, (y, x) in enumerate(offsets)])
+    return out.to(frames.dtype).reshape(B, L, C, H, W)
+
+
 def policy_loss(model: ControlTransformer, batch: dict[str, Tensor]) -> Tensor:
     """Downstream BC / RTG loss: the policy head's actions vs the batch's actions (valid dims)."""
     obs_emb = model.encode_observations(batch["obs"])
@@ -444,8 +457,9 @@ class PretrainObjective:
 class PolicyObjective:
     """Downstream BC or RTG: the policy head's action loss, plus optional auxiliary SMART terms."""
 
-    def __init__(self, auxiliary: PretrainObjective | None = None):
+    def __init__(self, auxiliary: PretrainObjective | None = None, shift: int = 0):
         self.auxiliary = auxiliary
+        self.shift = int(shift)  # random-shift augmentation of the frames, in pixels
         self.uses_momentum_encoder = auxiliary is not None
 
     def __call__(
@@ -460,6 +474,8 @@ class PolicyObjective:
             raise ValueError(
                 "finetuning needs a model with a policy head (policy_head='bc' or 'rtg')"
             )
+        if self.shift and model.training:
+            batch = {**batch, "obs": random_shift(batch["obs"], self.shift, generator)}
         losses = {"policy": policy_loss(model, batch)}
         if self.auxiliary is not None:
             aux = self.auxiliary(model, batch, progress, target_encoder, generator)
@@ -472,4 +488,4 @@ class PolicyObjective:
 
     def to_dict(self) -> dict:
         aux = self.auxiliary.to_dict() if self.auxiliary is not None else None
-        return {"kind": "policy", "auxiliary": aux}
+        return {"kind": "policy", "auxiliary": aux, "shift": self.shift}

@@ -47,7 +47,7 @@ import torch
 import torch.distributed as dist
 from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
-from torch.optim.lr_scheduler import CosineAnnealingLR, LinearLR, SequentialLR
+from torch.optim.lr_scheduler import LambdaLR
 from torch.utils.data import DataLoader, Subset
 from tqdm.auto import tqdm
 
@@ -94,6 +94,10 @@ class TrainConfig:
     holdout: float = 0.0  # fraction of each dataset's episodes kept out of training
     val_every: int = 0  # steps between validation losses on the held-out episodes (0: off)
     val_batches: int = 4  # fixed batches of held-out windows each validation averages
+    # Early stopping on the validation loss: end with the weights of the lowest one, and stop
+    # after this many validations without a new lowest (0: train to the end).
+    restore_best_val: bool = False
+    early_stop_patience: int = 0
 
     def __post_init__(self) -> None:
         if self.precision not in PRECISIONS:
@@ -124,35 +128,46 @@ def resolve_device(device: str) -> torch.device:
 # -- optimisation --------------------------------------------------------------------------
 
 
-def param_groups(model: nn.Module, weight_decay: float) -> list[dict[str, Any]]:
-    """Decay the weights of Linear and Conv layers only (not biases, norms, embeddings, tokens)."""
-    decay, no_decay = [], []
-    for module in model.modules():
+def param_groups(
+    model: nn.Module, weight_decay: float, lr_scale: Callable[[str], float] | None = None
+) -> list[dict[str, Any]]:
+    """Decay the weights of Linear and Conv layers only (not biases, norms, embeddings, tokens).
+
+    ``lr_scale(parameter name)`` multiplies a parameter's learning rate (finetuning trains a
+    pretrained body slower than its new head); each group records its ``lr_scale``.
+    """
+    groups: dict[tuple[float, bool], list[nn.Parameter]] = {}
+    for module_name, module in model.named_modules():
         for name, p in module.named_parameters(recurse=False):
             if not p.requires_grad:
                 continue
+            full = f"{module_name}.{name}" if module_name else name
+            scale = float(lr_scale(full)) if lr_scale is not None else 1.0
             is_weight = name == "weight" and isinstance(module, (nn.Linear, nn.Conv2d))
-            (decay if is_weight else no_decay).append(p)
+            groups.setdefault((scale, True), [])
+            groups.setdefault((scale, False), [])
+            groups[(scale, is_weight)].append(p)
+    if not groups:
+        groups = {(1.0, True): [], (1.0, False): []}
     return [
-        {"params": decay, "weight_decay": weight_decay},
-        {"params": no_decay, "weight_decay": 0.0},
+        {"params": ps, "weight_decay": weight_decay if decay else 0.0, "lr_scale": scale}
+        for (scale, decay), ps in sorted(groups.items(), key=lambda kv: (-kv[0][0], not kv[0][1]))
     ]
 
 
-def make_schedule(
-    optimizer: torch.optim.Optimizer, cfg: TrainConfig, total_steps: int
-) -> SequentialLR:
+def lr_factor(step: int, cfg: TrainConfig, total_steps: int) -> float:
+    """The schedule's multiplier of each group's learning rate at ``step``: linear warmup from
+    ``warmup_start_factor``, then cosine decay to ``min_lr_frac``."""
     warmup = max(1, int(cfg.warmup_frac * total_steps))
-    return SequentialLR(
-        optimizer,
-        [
-            LinearLR(optimizer, start_factor=cfg.warmup_start_factor, total_iters=warmup),
-            CosineAnnealingLR(
-                optimizer, T_max=max(1, total_steps - warmup), eta_min=cfg.lr * cfg.min_lr_frac
-            ),
-        ],
-        milestones=[warmup],
-    )
+    if step < warmup:
+        return cfg.warmup_start_factor + (1.0 - cfg.warmup_start_factor) * step / warmup
+    t = min(1.0, (step - warmup) / max(1, total_steps - warmup))
+    return cfg.min_lr_frac + (1.0 - cfg.min_lr_frac) * 0.5 * (1.0 + math.cos(math.pi * t))
+
+
+def make_schedule(optimizer: torch.optim.Optimizer, cfg: TrainConfig, total_steps: int) -> LambdaLR:
+    """:func:`lr_factor` for every group alike, so scaled groups keep their ratio."""
+    return LambdaLR(optimizer, lambda step: lr_factor(step, cfg, total_steps))
 
 
 def fused_adamw_kwargs(device: torch.device) -> dict[str, bool]:
@@ -234,6 +249,7 @@ class Trainer:
         evaluator: Evaluator | None = None,
         card: Callable[[CheckpointMeta], str] | None = None,
         validation: WindowDataset | None = None,
+        lr_scale: Callable[[str], float] | None = None,
     ):
         self.cfg = cfg
         self.device = resolve_device(cfg.device)
@@ -268,6 +284,10 @@ class Trainer:
         self.card = card
         self.validation = validation
         self._val_batches: list[dict[str, Tensor]] | None = None
+        self.best_val: tuple[int, float] | None = None  # (step, loss) of the lowest validation
+        self._best_val_weights: dict[str, Tensor] | None = None
+        self._stale_validations = 0
+        self.stopped_early = False
 
         self.steps_per_epoch = cfg.steps_per_epoch or max(1, dataset.num_windows // cfg.batch_size)
         self.total_steps = cfg.epochs * self.steps_per_epoch
@@ -285,8 +305,11 @@ class Trainer:
             if getattr(objective, "uses_momentum_encoder", False)
             else None
         )
+        groups = param_groups(self.model, cfg.weight_decay, lr_scale)
+        for group in groups:
+            group["lr"] = cfg.lr * group["lr_scale"]
         self.optimizer = torch.optim.AdamW(
-            param_groups(self.model, cfg.weight_decay),
+            groups,
             lr=cfg.lr,
             betas=(cfg.beta1, cfg.beta2),
             **fused_adamw_kwargs(self.device),
@@ -326,16 +349,30 @@ class Trainer:
         return tensors
 
     def save_resume(self) -> None:
-        """Write the full training state; every rank writes its own RNG states."""
+        """Write the full training state, every rank's RNG states included, as one folder that
+        replaces the previous one at once: a kill at any moment leaves one whole state."""
         final = self.out / "resume"
+        # Each rank's RNG states go beside the folder first; the main rank moves them in.
+        staged = self.out / f".rng-rank{self.rank}.safetensors"
+        rng = {"torch": torch.get_rng_state(), "generator": self.generator.get_state()}
+        if self.device.type == "cuda":
+            rng["cuda"] = torch.cuda.get_rng_state(self.device)
+        atomic_write(staged, lambda p: save_file(rng, p))
+        if self.world_size > 1:
+            dist.barrier()
         if self.is_main:
             tmp = self.out / f".resume-tmp-{os.getpid()}"
             shutil.rmtree(tmp, ignore_errors=True)
             tmp.mkdir(parents=True)
             save_file(self.state_tensors(), str(tmp / "state.safetensors"))
+            if self._best_val_weights is not None:
+                save_file(self._best_val_weights, str(tmp / "best_val.safetensors"))
             _, groups = _optimizer_tensors(self.optimizer)
             state = {
                 "step": self.step,
+                "best_val": self.best_val,
+                "stale_validations": self._stale_validations,
+                "stopped_early": self.stopped_early,
                 "best_return": self.best_return if math.isfinite(self.best_return) else None,
                 "history": self.history,
                 "schedule": self.schedule.state_dict(),
@@ -344,13 +381,11 @@ class Trainer:
                 "world_size": self.world_size,
             }
             (tmp / "state.json").write_text(json.dumps(state, indent=1))
+            for rank in range(self.world_size):
+                os.replace(
+                    self.out / f".rng-rank{rank}.safetensors", tmp / f"rng-rank{rank}.safetensors"
+                )
             replace_dir(tmp, final)
-        if self.world_size > 1:
-            dist.barrier()
-        rng = {"torch": torch.get_rng_state(), "generator": self.generator.get_state()}
-        if self.device.type == "cuda":
-            rng["cuda"] = torch.cuda.get_rng_state(self.device)
-        atomic_write(final / f"rng-rank{self.rank}.safetensors", lambda p: save_file(rng, p))
         if self.world_size > 1:
             dist.barrier()
 
@@ -358,7 +393,10 @@ class Trainer:
         """Restore the state written by ``save_resume``; False if there is none."""
         folder = self.out / "resume"
         if not (folder / "state.json").is_file():
-            return False
+            # A kill inside replace_dir's swap leaves the previous state as resume.old.
+            folder = self.out / "resume.old"
+            if not (folder / "state.json").is_file():
+                return False
         state = json.loads((folder / "state.json").read_text())
         if state["world_size"] != self.world_size:
             raise ValueError(
@@ -385,6 +423,11 @@ class Trainer:
         self.step = int(state["step"])
         self.best_return = state["best_return"] if state["best_return"] is not None else -math.inf
         self.history = state["history"]
+        self.best_val = tuple(state["best_val"]) if state.get("best_val") else None
+        self._stale_validations = int(state.get("stale_validations", 0))
+        self.stopped_early = bool(state.get("stopped_early", False))
+        if (folder / "best_val.safetensors").is_file():
+            self._best_val_weights = load_file(str(folder / "best_val.safetensors"))
         return True
 
     def save_policy_checkpoint(self, name: str, extra: dict[str, Any] | None = None) -> Path:
@@ -446,7 +489,14 @@ class Trainer:
         return previous
 
     def _should_stop(self) -> bool:
-        flag = torch.tensor([1.0 if self._stop_signal is not None else 0.0])
+        if self.is_main and self._early_stop() and not self.stopped_early:
+            self.stopped_early = True
+            tqdm.write(
+                f"early stop at step {self.step}: no lower validation loss in "
+                f"{self._stale_validations} validations (lowest at step {self.best_val[0]})"
+            )
+        stop = self._stop_signal is not None or self.stopped_early
+        flag = torch.tensor([1.0 if stop else 0.0])
         if self.world_size > 1:
             dist.all_reduce(flag, op=dist.ReduceOp.MAX)  # every rank stops at the same step
         return bool(flag.item())
@@ -548,6 +598,19 @@ class Trainer:
         self._append_csv(self.out / "val.csv", row)
         for k, v in losses.items():
             self.writer.add_scalar(f"val/{k}", v, self.step)
+        if self.best_val is None or losses["loss"] < self.best_val[1]:
+            self.best_val = (self.step, losses["loss"])
+            self._stale_validations = 0
+            if self.cfg.restore_best_val:
+                self._best_val_weights = {
+                    k: v.detach().cpu().clone() for k, v in self.model.state_dict().items()
+                }
+        else:
+            self._stale_validations += 1
+
+    def _early_stop(self) -> bool:
+        patience = self.cfg.early_stop_patience
+        return patience > 0 and self._stale_validations >= patience
 
     def fit(self, resume: bool = False) -> Path:
         """Train to the end (or to a SIGTERM/SIGINT, after saving); returns the ``last/`` folder."""
@@ -571,7 +634,8 @@ class Trainer:
             unit="step",
         )
         try:
-            for batch in self._loader():
+            # A run that stopped early is finished: a rerun only writes its checkpoint again.
+            for batch in () if self.stopped_early else self._loader():
                 progress = self.step / self.total_steps
                 losses, grad_norm = self.train_step(batch, progress)
                 self.step += 1
@@ -617,14 +681,20 @@ class Trainer:
             if self.writer is not None:
                 self.writer.close()
         elapsed = time.perf_counter() - start_time
-        finished = self.step >= self.total_steps
+        finished = self.step >= self.total_steps or self.stopped_early
         if finished:
             self.save_resume()
         last = self.out / "last"
         if self.is_main:
-            last = self.save_policy_checkpoint(
-                "last", {"wall_time_s": round(elapsed, 1), "finished": finished}
-            )
+            extra: dict[str, Any] = {"wall_time_s": round(elapsed, 1), "finished": finished}
+            if self.best_val is not None:
+                extra["best_val_step"], extra["best_val_loss"] = self.best_val
+                extra["stopped_early"] = self.stopped_early
+            if finished and self._best_val_weights is not None:
+                # Early stopping's result: the weights of the lowest validation loss.
+                self.model.load_state_dict(self._best_val_weights)
+                extra["weights_from_step"] = self.best_val[0]
+            last = self.save_policy_checkpoint("last", extra)
         if self._stop_signal is not None and not finished:
             raise KeyboardInterrupt(
                 f"stopped by signal {self._stop_signal} at step {self.step}; rerun with --resume"

@@ -161,9 +161,19 @@ def test_holdout_splits_episodes_and_pretraining_logs_a_validation_loss(tmp_path
         datasets=data,
         model_preset="tiny",
         context_len=6,
-        train=TrainConfig(out_dir=str(tmp_path / "run"), epochs=1, steps_per_epoch=12,
-                          batch_size=4, num_workers=0, precision="fp32", log_every=2,
-                          holdout=0.2, val_every=4, val_batches=2, threads=1),
+        train=TrainConfig(
+            out_dir=str(tmp_path / "run"),
+            epochs=1,
+            steps_per_epoch=12,
+            batch_size=4,
+            num_workers=0,
+            precision="fp32",
+            log_every=2,
+            holdout=0.2,
+            val_every=4,
+            val_batches=2,
+            threads=1,
+        ),
     )
     last = pretrain(cfg)
     val_log = read_csv_columns(tmp_path / "run" / "val.csv")
@@ -171,3 +181,73 @@ def test_holdout_splits_episodes_and_pretraining_logs_a_validation_loss(tmp_path
     assert {"val_loss", "val_forward", "val_inverse", "val_masked_control"} <= set(val_log)
     assert (last / "loss_curves.png").stat().st_size > 0
     assert "## Loss curves" in (last / "README.md").read_text()
+
+
+def test_random_shift_moves_whole_windows_within_the_padding():
+    from smart_agents.objectives import random_shift
+
+    frames = torch.arange(2 * 3 * 1 * 8 * 8, dtype=torch.uint8).reshape(2, 3, 1, 8, 8)
+    g = torch.Generator().manual_seed(0)
+    out = random_shift(frames, 2, g)
+    assert out.shape == frames.shape and out.dtype == torch.uint8
+    assert random_shift(frames, 0) is frames
+    for b in range(2):  # one offset per window: every frame of it moved alike
+        shifts = set()
+        for t in range(3):
+            src, dst = frames[b, t, 0].int(), out[b, t, 0].int()
+            # the interior of the output is the source translated by some (dy, dx)
+            for dy in range(-2, 3):
+                for dx in range(-2, 3):
+                    if torch.equal(dst[2:6, 2:6], src[2 + dy : 6 + dy, 2 + dx : 6 + dx]):
+                        shifts.add((dy, dx))
+        assert len(shifts) == 1
+
+
+def test_body_lr_scale_and_early_stopping_with_best_weights(tmp_path):
+    from smart_agents.evaluate import read_csv_columns
+    from smart_agents.train import Trainer, param_groups
+
+    model = ControlTransformer(ControlTransformerConfig.preset("tiny", policy_head="bc"))
+    groups = param_groups(model, 0.1, lambda n: 1.0 if n.startswith("bc_head.") else 0.25)
+    assert [g["lr_scale"] for g in groups] == [1.0, 1.0, 0.25, 0.25]
+    heads = {id(p) for g in groups[:2] for p in g["params"]}
+    assert heads == {id(p) for p in model.bc_head.parameters()}
+
+    data = [
+        str(write_synthetic(tmp_path / "d", "walker-walk", [20, 22, 24, 26, 28, 30], size=SIZE))
+    ]
+    from smart_agents.finetune import FinetuneConfig, finetune
+
+    train = TrainConfig(
+        out_dir=str(tmp_path / "ft"),
+        epochs=1,
+        steps_per_epoch=40,
+        batch_size=4,
+        num_workers=0,
+        precision="fp32",
+        lr=3e-2,
+        threads=1,
+        holdout=0.3,
+        val_every=2,
+        val_batches=1,
+        restore_best_val=True,
+        early_stop_patience=2,
+        log_every=2,
+    )
+    cfg = FinetuneConfig(
+        task="walker-walk",
+        dataset=data[0],
+        model_preset="tiny",
+        eval_episodes=0,
+        train=train,
+        augment_shift=2,
+    )
+    result = finetune(cfg)
+    val = read_csv_columns(tmp_path / "ft" / "val.csv")
+    best_step = int(val["step"][np.argmin(val["val_loss"])])
+    training = __import__("json").loads((result.last / "config.json").read_text())["training"]
+    assert training["weights_from_step"] == best_step == training["best_val_step"]
+    if training["stopped_early"]:  # two validations without a new lowest, then stop
+        assert len(val["step"]) - 1 - int(np.argmin(val["val_loss"])) == 2
+        assert training["steps"] < 40
+    assert Trainer  # the trainer these runs went through

@@ -279,6 +279,11 @@ def test_every_train_config_field_is_a_flag():
         "checkpoint_every": 9,
         "momentum_tau": 0.01,
         "reuse_memory": False,
+        "holdout": 0.1,
+        "val_every": 5,
+        "val_batches": 2,
+        "restore_best_val": True,
+        "early_stop_patience": 3,
     }
     assert set(changed) == {f.name for f in dataclasses.fields(TrainConfig)}
     argv = []
