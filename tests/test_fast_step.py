@@ -9,6 +9,7 @@ only the order of floating-point operations, so in fp32 they agree with the plai
 from __future__ import annotations
 
 import csv
+import json
 import math
 
 import numpy as np
@@ -205,7 +206,8 @@ def test_random_shift_moves_whole_windows_within_the_padding():
 
 def test_body_lr_scale_and_early_stopping_with_best_weights(tmp_path):
     from smart_agents.evaluate import read_csv_columns
-    from smart_agents.train import Trainer, param_groups
+    from smart_agents.finetune import FinetuneConfig, finetune
+    from smart_agents.train import param_groups
 
     model = ControlTransformer(ControlTransformerConfig.preset("tiny", policy_head="bc"))
     groups = param_groups(model, 0.1, lambda n: 1.0 if n.startswith("bc_head.") else 0.25)
@@ -216,8 +218,6 @@ def test_body_lr_scale_and_early_stopping_with_best_weights(tmp_path):
     data = [
         str(write_synthetic(tmp_path / "d", "walker-walk", [20, 22, 24, 26, 28, 30], size=SIZE))
     ]
-    from smart_agents.finetune import FinetuneConfig, finetune
-
     train = TrainConfig(
         out_dir=str(tmp_path / "ft"),
         epochs=1,
@@ -245,9 +245,8 @@ def test_body_lr_scale_and_early_stopping_with_best_weights(tmp_path):
     result = finetune(cfg)
     val = read_csv_columns(tmp_path / "ft" / "val.csv")
     best_step = int(val["step"][np.argmin(val["val_loss"])])
-    training = __import__("json").loads((result.last / "config.json").read_text())["training"]
+    training = json.loads((result.last / "config.json").read_text())["training"]
     assert training["weights_from_step"] == best_step == training["best_val_step"]
     if training["stopped_early"]:  # two validations without a new lowest, then stop
         assert len(val["step"]) - 1 - int(np.argmin(val["val_loss"])) == 2
         assert training["steps"] < 40
-    assert Trainer  # the trainer these runs went through
