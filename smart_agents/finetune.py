@@ -105,18 +105,32 @@ def _load_start(
     return state, meta, "scratch" if cfg.scratch else "pretrained"
 
 
+def rtg_scale_for(spec: TaskSpec, max_return: float | None = None) -> float:
+    """What a task's returns-to-go are divided by before their Tanh embedding: its expert score,
+    so an expert's return maps to 1 whatever the task's reward scale (hopper-hop's expert makes
+    200, cartpole-balance's 1000), else the dataset's largest return."""
+    if spec.expert_score:
+        return float(spec.expert_score)
+    if max_return is not None and max_return > 0:
+        return float(max_return)
+    return ControlTransformerConfig.rtg_scale
+
+
 def build_model(
     cfg: FinetuneConfig,
     dataset_render: dict[str, Any],
     episode_length: int,
     spec: TaskSpec | None = None,
+    max_return: float | None = None,
 ) -> tuple[ControlTransformer, ActionSpaceLayout, str, CheckpointMeta | None]:
     """The model to finetune, with its policy head, in the action layout the task acts in.
 
-    ``spec`` is ``cfg.task``'s catalog entry (looked up when not given).
+    ``spec`` is ``cfg.task``'s catalog entry (looked up when not given); an RTG head scales
+    returns by :func:`rtg_scale_for` (``max_return``: the dataset's largest).
     """
     spec = spec or get_task(cfg.task)
     state, start_meta, init = _load_start(cfg)
+    rtg_scale = rtg_scale_for(spec, max_return)
     if start_meta is None:
         layout = ActionSpaceLayout.from_tasks([spec.name])
         model_cfg = ControlTransformerConfig.preset(
@@ -125,6 +139,7 @@ def build_model(
             action_dim=layout.dim,
             max_timestep=episode_length,
             policy_head=cfg.method,
+            rtg_scale=rtg_scale,
         )
         torch.manual_seed(cfg.train.seed)
         return ControlTransformer(model_cfg), layout, init, None
@@ -143,15 +158,16 @@ def build_model(
     except ActionSpaceError:
         layout, reinit = ActionSpaceLayout.from_tasks([spec.name]), True
     pretrained_cfg = start_meta.model
+    # A policy head starts fresh unless the checkpoint has this method's head (the
+    # reward-based ablation pretrains the RTG head and embedding) for the same action layout;
+    # a kept RTG head keeps the return scale it learnt with.
+    keeps_head = not reinit and pretrained_cfg.policy_head == cfg.method
+    if not keeps_head:
+        pretrained_cfg = dataclasses.replace(pretrained_cfg, rtg_scale=rtg_scale)
     torch.manual_seed(cfg.train.seed)
     model = ControlTransformer(dataclasses.replace(pretrained_cfg, policy_head=cfg.method))
     if state is not None:
-        # The pretrained weights; a policy head starts fresh unless the checkpoint has this
-        # method's head (the reward-based ablation pretrains the RTG head and embedding) for
-        # the same action layout.
-        kept = HEAD_PREFIXES[cfg.method]
-        if reinit or pretrained_cfg.policy_head != cfg.method:
-            kept = ()
+        kept = HEAD_PREFIXES[cfg.method] if keeps_head else ()
         fresh_prefixes = tuple(p for p in _POLICY_PREFIXES if p not in kept)
         state = {k: v for k, v in state.items() if not k.startswith(fresh_prefixes)}
         fresh = {k: v for k, v in model.state_dict().items() if k.startswith(fresh_prefixes)}
@@ -189,7 +205,11 @@ def finetune(
             cfg.dataset, "rewards", "RTG finetuning needs rewards, and this dataset's are all zero"
         )
     model, layout, init, start_meta = build_model(
-        cfg, dict(data.render), int(data.meta["episode_length"]), spec
+        cfg,
+        dict(data.render),
+        int(data.meta["episode_length"]),
+        spec,
+        max_return=float(data.episode_returns.max()) if data.num_episodes else None,
     )
     facts = dataset_facts([data], layout)
     if cfg.freeze_encoder:

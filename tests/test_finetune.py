@@ -350,3 +350,17 @@ def test_rtg_finetuning_keeps_the_rtg_head_a_reward_based_checkpoint_pretrained(
     assert not torch.equal(
         unseen["rtg_embedding.0.weight"], pre.state_dict()["rtg_embedding.0.weight"]
     )
+
+
+def test_rtg_returns_are_scaled_by_the_tasks_expert_score():
+    from smart_agents.catalog import get_task
+    from smart_agents.finetune import build_model, rtg_scale_for
+
+    assert rtg_scale_for(get_task("hopper-hop")) == 200.0  # its returns never reach 1000
+    assert rtg_scale_for(get_task("cartpole-balance")) == 1000.0
+    no_score = get_task("fish-swim")
+    assert no_score.expert_score is None
+    assert rtg_scale_for(no_score, max_return=321.0) == 321.0
+    cfg = FinetuneConfig(task="hopper-hop", dataset="unused", method="rtg", model_preset="tiny")
+    model, _, _, _ = build_model(cfg, {"image_size": 36, "camera_id": 0, "preset": "fast"}, 250)
+    assert model.config.rtg_scale == 200.0
