@@ -13,6 +13,7 @@ sets ``func``; :data:`COMMANDS` lists them, and :func:`main` dispatches.
     smart-agents pretrain DATASET... --out DIR [--preset paper|small] [--resume]
     smart-agents finetune TASK DATASET --out DIR [--checkpoint NAME] [--method bc|rtg] [--scratch]
     smart-agents evaluate CHECKPOINT [--task TASK] [--episodes N]
+    smart-agents paper-table --out results/ [--tasks ...] [--methods ...] [--seeds 0 1 2]
     smart-agents baseline {dt-pretrain,dt-finetune,acl-pretrain,sb3,evaluate,table} ...
 """
 
@@ -418,6 +419,12 @@ def add_baseline(subparsers) -> None:
     add(subparsers)
 
 
+def add_paper_table(subparsers) -> None:
+    from smart_agents.comparison import add_paper_table as add
+
+    add(subparsers)
+
+
 COMMANDS: list[Callable] = [
     add_collect,
     add_datasets,
@@ -426,6 +433,7 @@ COMMANDS: list[Callable] = [
     add_finetune,
     add_evaluate,
     add_baseline,
+    add_paper_table,
 ]
 
 
