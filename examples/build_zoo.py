@@ -237,7 +237,7 @@ def main(argv=None) -> None:
             if stage == "experts":
                 train_expert(task, steps=args.expert_steps, out=expert_dir, replay_dir=learner)
                 if not (kept / "meta.json").is_file():  # an hour of SAC made these states
-                    shutil.copytree(learner, kept, ignore=shutil.ignore_patterns("replay"))
+                    shutil.copytree(learner, kept, ignore=shutil.ignore_patterns("replay", ".lock"))
                 print(f"expert {task}: {expert_dir}")
                 continue
             if stage == "exploratory":
