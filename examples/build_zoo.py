@@ -201,12 +201,37 @@ def pretrain_checkpoint(name: str, args, data: Path, zoo: Path) -> Path:
     if folder.exists():
         shutil.rmtree(folder)
     shutil.copytree(last, folder)
+    add_data_cards(folder / "README.md", zoo, datasets)
     if not own_zoo(zoo):
         steps_done = json.loads((last / "config.json").read_text())["training"]["steps"]
         zoo_registry.register(
             name, folder, f"{description} ({args.preset} preset, {steps_done} steps of batch 64)"
         )
     return folder
+
+
+def add_data_cards(card: Path, zoo: Path, datasets: list[str]) -> None:
+    """Append the data cards of the datasets a checkpoint was pretrained on to its model card."""
+    lines = [
+        "",
+        "## Data",
+        "",
+        "| dataset | episodes | steps | return (mean ± std) | meta.json sha256 |",
+    ]
+    lines.append("|---|---:|---:|---:|---|")
+    for path in datasets:
+        ds = open_dataset(path, verify=False)
+        kind = Path(path).parent.name
+        seed = Path(path).name.removeprefix(ds.task).lstrip("-")
+        name = "-".join(x for x in (kind, seed, ds.task) if x)
+        c = zoo / "data" / "cards" / f"{name}.json"
+        r = json.loads(c.read_text()) if c.is_file() else data_card(kind, Path(path), "", None)
+        lines.append(
+            f"| {name} | {r['episodes']} | {r['steps']:,} | {r['return_mean']:.1f} ± "
+            f"{r['return_std']:.1f} | `{r['meta_sha256'][:16]}…` |"
+        )
+    lines += ["", "Data cards: `zoo/data/README.md` (commands, wall times).", ""]
+    atomic_write_text(card, card.read_text().rstrip("\n") + "\n" + "\n".join(lines))
 
 
 def own_zoo(zoo: Path) -> bool:
