@@ -188,8 +188,8 @@ class DecisionTransformer(nn.Module):
             raise ValueError(f"window length must be in [1, {self.config.context_len}], got {L}")
         if timestep.shape != (B,) or timestep.is_floating_point():
             raise ValueError(f"timestep must be an int tensor of shape ({B},)")
-        if timestep.numel() and (timestep.min() < 0 or timestep.max() > self.config.max_timestep):
-            raise ValueError(f"timestep must lie in [0, {self.config.max_timestep}] (max_timestep)")
+        # The range [0, max_timestep] is checked once where data enters (the trainer, the
+        # policy), not here, where it would wait on the device at every forward.
         # Scaled in fp32: returns of hundreds lose their units digit in bf16.
         rtg_emb = self.rtg_tokenizer(rtg[..., None].float() / self.config.rtg_scale)
         tokens = torch.stack([rtg_emb, obs_emb, act_emb], dim=2).reshape(B, TOKENS_PER_STEP * L, d)
