@@ -288,7 +288,8 @@ def test_an_expert_missing_from_the_zoo_is_a_clear_error(tmp_path):
     from smart_agents.data import CollectConfig, collect
 
     with pytest.raises(FileNotFoundError, match="cartpole-balance"):  # lists the experts it has
-        collect(CollectConfig(task="walker-walk", kind="expert", steps=250), tmp_path / "d")
+        # fish-swim is one of the challenging extras, for which the zoo trains no expert
+        collect(CollectConfig(task="fish-swim", kind="expert", steps=250), tmp_path / "d")
     assert not (tmp_path / "d").exists()
 
 

@@ -34,6 +34,9 @@ def test_wheel_ships_the_task_catalog_and_the_zoo(tmp_path):
     assert "smart_agents/envs_data/tasks.toml" in names
     assert "smart_agents/zoo_data/registry.toml" in names
     for path in (REPO / "zoo").rglob("*"):
+        if (REPO / "zoo" / "data") in path.parents:  # datasets: build_zoo's input, not shipped
+            assert f"smart_agents/zoo_data/{path.relative_to(REPO / 'zoo').as_posix()}" not in names
+            continue
         if path.is_file() and path.suffix in {".json", ".safetensors", ".toml", ".md"}:
             assert f"smart_agents/zoo_data/{path.relative_to(REPO / 'zoo').as_posix()}" in names
     assert not any(n.startswith(("tests/", "benchmarks/", "examples/")) for n in names)
