@@ -14,14 +14,15 @@ after a kill, in a later session or on a fresh machine:
 3. ``random`` (pretraining tasks): as many steps of uniform random actions, rendered;
 4. ``demos``: ``--demo-episodes`` episodes of each task's expert, rendered (BC data);
 5. ``replay``: the committed Sampled Replay selection, rendered into ``data/replay/<task>``;
-6. ``pretrain``: ``smart-exploratory`` on the Exploratory data and ``smart-random`` on the
-   Random data of the five pretraining tasks, the same recipe for both (the ``small`` preset,
-   ``--pretrain-steps`` steps of batch 64 with the paper's mixture weights and 10 curriculum
-   epochs, 5% of each dataset's episodes held out for a validation loss), in ``runs/<name>``
-   (resumed where a killed run left it), then copied into ``zoo/<name>`` and registered.
-   The small preset because it fits the budget: its step is 0.98 s at batch 64 here, so 8,000
-   steps (15.4M window-frames, 10x the first smart-exploratory) take ~2.2 hours; the paper
-   preset's 1.42 s at batch 32 would take ~6.3 hours at batch 64.
+6. ``single``: for the CT-single baseline's four tasks (``comparison.BASELINE_TASKS``), as
+   much Exploratory data of the task's own as a pretraining task has: the first 100K steps of
+   its expert's learner, rendered into ``data/exploratory-single/<task>``;
+7. ``pretrain``: ``smart-exploratory`` on the Exploratory data and ``smart-random`` on the
+   Random data of the five pretraining tasks, by the same recipe
+   (:func:`smart_agents.pretrain.recipe_config`: the ``small`` preset, ``--pretrain-steps``
+   steps of batch 64 with the paper's mixture weights and 10 curriculum epochs, 5% of each
+   dataset's episodes held out for a validation loss), in ``runs/<name>`` (resumed where a
+   killed run left it), then copied into ``zoo/<name>`` and registered.
 
 Each finished dataset gets a data card in ``zoo/data/cards/<kind>-<task>.json`` (steps,
 episodes, returns, bytes, the sha256 of its ``meta.json`` (which lists every chunk's sha256),
@@ -41,29 +42,18 @@ import time
 from pathlib import Path
 
 from smart_agents import zoo as zoo_registry
-from smart_agents.catalog import PAPER_PRETRAIN_TASKS, get_task
-from smart_agents.data import CollectConfig, collect, derive_dataset, open_dataset
+from smart_agents.catalog import PAPER_PRETRAIN_TASKS, PAPER_TASKS, get_task
+from smart_agents.comparison import BASELINE_TASKS
+from smart_agents.data import CollectConfig, collect, derive_dataset, layout, open_dataset
 from smart_agents.data.experts import default_expert_dir, train_expert
 from smart_agents.data.render import render_dataset
 from smart_agents.files import atomic_write_json, atomic_write_text
-from smart_agents.pretrain import PretrainConfig, pretrain
+from smart_agents.pretrain import RECIPE_BATCH, RECIPE_PRESET, RECIPE_STEPS, pretrain, recipe_config
 from smart_agents.resources import zoo_dir
-from smart_agents.train import TrainConfig
 
-# The ten tasks of the paper's comparison: five pretraining tasks, three unseen tasks, two
-# unseen domains.
-PAPER_TASKS = (
-    *PAPER_PRETRAIN_TASKS,
-    "cartpole-balance",
-    "hopper-stand",
-    "walker-walk",
-    "pendulum-swingup",
-    "finger-spin",
-)
-STAGES = ("experts", "exploratory", "random", "demos", "replay", "pretrain")
+STAGES = ("experts", "exploratory", "random", "demos", "replay", "single", "pretrain")
 EXPLORATORY_STEPS = 50_000  # per learner; two learners per task: 100K steps per task
 DEMO_EPISODES = 20
-PRETRAIN_STEPS = 8_000  # x batch 64 x 30 frames = 15.4M window-frames
 PRETRAINED = {  # zoo name: (dataset kind, description)
     "smart-exploratory": (
         "exploratory",
@@ -89,8 +79,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument(
         "--expert-steps", type=int, default=None, help="default: per task (about 1 CPU hour)"
     )
-    p.add_argument("--pretrain-steps", type=int, default=PRETRAIN_STEPS)
-    p.add_argument("--preset", default="small", help="pretraining model preset")
+    p.add_argument("--pretrain-steps", type=int, default=RECIPE_STEPS)
+    p.add_argument("--preset", default=RECIPE_PRESET, help="pretraining model preset")
     p.add_argument("--runs", default="runs", help="where pretraining runs keep their state")
     return p.parse_args(argv)
 
@@ -146,25 +136,22 @@ def write_card(zoo: Path, card: dict) -> None:
     atomic_write_text(zoo / "data" / "README.md", "\n".join(lines) + "\n")
 
 
-def finished(path: Path) -> bool:
-    """A complete, rendered dataset is there."""
-    meta = path / "meta.json"
-    if not meta.is_file() or not json.loads(meta.read_text()).get("complete"):
-        return False
-    return open_dataset(path, verify=False).rendered
-
-
 def ensure(path: Path, make, *args) -> float | None:
     """Run ``make(*args)`` unless ``path`` is finished; its wall time, or None if it was."""
-    if finished(path):
+    if layout.is_finished(path):
         return None
     t0 = time.perf_counter()
     make(*args)
     return time.perf_counter() - t0
 
 
-def cut_exploratory(replay: Path, out: Path, steps: int) -> None:
-    render_dataset(derive_dataset(replay, out, "exploratory", steps=steps))
+def cut(zoo: Path, kind: str, replay: Path, out: Path, steps: int) -> None:
+    """Exploratory data cut from a learner's replay (its first ``steps`` steps), rendered."""
+    wall = ensure(
+        out, lambda: render_dataset(derive_dataset(replay, out, "exploratory", steps=steps))
+    )
+    cmd = f"smart-agents datasets derive {replay} {out} --select exploratory --steps {steps}"
+    write_card(zoo, data_card(kind, out, cmd, wall))
 
 
 def render_copy(source: Path, out: Path) -> None:
@@ -175,26 +162,10 @@ def render_copy(source: Path, out: Path) -> None:
 
 def pretrain_checkpoint(name: str, args, data: Path, zoo: Path) -> Path:
     kind, description = PRETRAINED[name]
-    datasets = sorted(
-        str(p)
-        for task in PAPER_PRETRAIN_TASKS
-        for p in (data / kind).glob(f"{task}*")
-        if finished(p)
+    datasets = layout.pretraining_datasets(data, kind)
+    cfg = recipe_config(
+        datasets, Path(args.runs) / name, steps=args.pretrain_steps, preset=args.preset
     )
-    if not datasets:
-        raise FileNotFoundError(f"no finished {kind} datasets under {data / kind}: run that stage")
-    steps, epochs = args.pretrain_steps, 10
-    train = TrainConfig(
-        out_dir=str(Path(args.runs) / name),
-        epochs=epochs,
-        steps_per_epoch=max(1, steps // epochs),
-        batch_size=64,
-        holdout=0.05,
-        val_every=max(1, steps // 40),
-        checkpoint_every=100,
-        log_every=20,
-    )
-    cfg = PretrainConfig(datasets=datasets, model_preset=args.preset, weights="paper", train=train)
     command = "python examples/build_zoo.py --stages pretrain"
     last = pretrain(cfg, resume=True, command=command)
     folder = zoo / name
@@ -205,7 +176,9 @@ def pretrain_checkpoint(name: str, args, data: Path, zoo: Path) -> Path:
     if not own_zoo(zoo):
         steps_done = json.loads((last / "config.json").read_text())["training"]["steps"]
         zoo_registry.register(
-            name, folder, f"{description} ({args.preset} preset, {steps_done} steps of batch 64)"
+            name,
+            folder,
+            f"{description} ({args.preset} preset, {steps_done} steps of batch {RECIPE_BATCH})",
         )
     return folder
 
@@ -250,14 +223,14 @@ def main(argv=None) -> None:
             for name in PRETRAINED:
                 print(f"pretrain {name}: {pretrain_checkpoint(name, args, data, zoo)}")
             continue
-        per_task = (
-            tasks
-            if stage in ("experts", "demos", "replay")
-            else [t for t in tasks if t in PAPER_PRETRAIN_TASKS]
-        )
+        per_task = {
+            "exploratory": [t for t in tasks if t in PAPER_PRETRAIN_TASKS],
+            "random": [t for t in tasks if t in PAPER_PRETRAIN_TASKS],
+            "single": [t for t in tasks if t in BASELINE_TASKS],
+        }.get(stage, tasks)
         for task in per_task:
             expert_dir = zoo / "experts" / task if own_zoo(zoo) else default_expert_dir(task)
-            learner = data / "learners" / task
+            learner = layout.learner_replay(data, task).parent
             kept = zoo / "data" / "sampled-replay" / task
             if stage == "experts":
                 train_expert(task, steps=args.expert_steps, out=expert_dir, replay_dir=learner)
@@ -266,40 +239,38 @@ def main(argv=None) -> None:
                 print(f"expert {task}: {expert_dir}")
                 continue
             if stage == "exploratory":
-                out = data / "exploratory" / f"{task}-seed0"
-                replay = learner / "replay"
-                wall = ensure(out, cut_exploratory, replay, out, n)
-                cmd = (
-                    f"smart-agents datasets derive {replay} {out} --select exploratory --steps {n}"
-                )
-                write_card(zoo, data_card("exploratory-seed0", out, cmd, wall))
-                out = data / "exploratory" / f"{task}-seed1"
+                seed0, seed1 = (layout.exploratory(data, task, s) for s in layout.EXPLORATORY_SEEDS)
+                cut(zoo, "exploratory-seed0", layout.learner_replay(data, task), seed0, n)
                 config = CollectConfig(
                     task, kind="learner", select="exploratory", steps=n, seed=1, seeds=1
                 )
-                wall = ensure(out, collect, config, out)
+                wall = ensure(seed1, collect, config, seed1)
                 cmd = (
                     f"smart-agents collect {task} --kind learner --select exploratory "
-                    f"--steps {n} --seed 1 --seeds 1 --out {out}"
+                    f"--steps {n} --seed 1 --seeds 1 --out {seed1}"
                 )
-                write_card(zoo, data_card("exploratory-seed1", out, cmd, wall))
+                write_card(zoo, data_card("exploratory-seed1", seed1, cmd, wall))
+                out = seed1
             elif stage == "random":
-                out, steps = data / "random" / task, 2 * n  # as many as the two learners' steps
+                out, steps = layout.random(data, task), 2 * n  # as many as the two learners'
                 config = CollectConfig(task, kind="random", steps=steps)
                 wall = ensure(out, collect, config, out)
                 cmd = f"smart-agents collect {task} --kind random --steps {steps} --out {out}"
                 write_card(zoo, data_card("random", out, cmd, wall))
             elif stage == "demos":
-                out, steps = data / "demos" / task, args.demo_episodes * EPISODE_STEPS
+                out, steps = layout.downstream(data, "bc", task), args.demo_episodes * EPISODE_STEPS
                 config = CollectConfig(task, kind="expert", steps=steps, expert_dir=str(expert_dir))
                 wall = ensure(out, collect, config, out)
                 cmd = f"smart-agents collect {task} --kind expert --steps {steps} --out {out}"
                 write_card(zoo, data_card("expert-demos", out, cmd, wall))
             elif stage == "replay":
-                out = data / "replay" / task
+                out = layout.downstream(data, "rtg", task)
                 wall = ensure(out, render_copy, kept, out)
                 cmd = f"cp -r zoo/data/sampled-replay/{task} {out}; smart-agents datasets render {out}"
                 write_card(zoo, data_card("sampled-replay", out, cmd, wall))
+            elif stage == "single":
+                out = layout.single_task(data, task)
+                cut(zoo, "exploratory-single", layout.learner_replay(data, task), out, 2 * n)
             print(f"{stage} {task}: {out}")
 
 

@@ -86,3 +86,10 @@ def normalized_score(name: str, episode_return: float) -> float:
 
 
 PAPER_PRETRAIN_TASKS: tuple[str, ...] = tuple(task_names("pretrain"))
+# The ten tasks of the paper's comparison: the pretraining tasks, the unseen tasks of those
+# domains and the unseen domains.
+PAPER_TASKS: tuple[str, ...] = (
+    *PAPER_PRETRAIN_TASKS,
+    *task_names("unseen-task"),
+    *task_names("unseen-domain"),
+)

@@ -1,31 +1,39 @@
 """The paper's comparison: every method on every task and seed, one recipe, one resumable command.
 
 ``smart-agents paper-table --out results/`` runs each (task, method, seed) of the grid that has
-no ``results.json`` yet, each in its own folder::
+no ``results.json`` yet, seed 0 of every cell first, so a partial grid already covers every
+task::
 
-    results/<task>/<method>/seed<k>/
-      train/          the finetuning run (checkpoints, logs)
-      results.json    50 fresh episodes of the *last* checkpoint (no selection on returns)
+    results/<task>/<method>/seed<k>/results.json   50 fresh episodes of the *last* checkpoint
+    results/pretrained/<name>/                     the baselines' starts the grid pretrains
+    runs/paper-table/...                           training state (not committed)
 
-then regenerates ``results/paper_table.md`` and ``results/paper_table.png`` from every
-``results.json`` there. A killed run leaves no ``results.json``, so the next invocation redoes it
-from its resume state. Methods are finetuning recipes from a starting point:
+then regenerates ``results/paper_table.md`` and its figures from every ``results.json`` there.
+A killed cell leaves no ``results.json``, so the next invocation redoes it from its resume
+state (or from the start on a fresh machine). The methods (:data:`METHODS`):
 
-- ``bc-scratch``, ``bc-smart-exploratory``, ``bc-smart-random``: BC on the task's expert
-  demonstrations (``DATA/demos/<task>``) from random weights or a zoo checkpoint;
-- ``rtg-scratch``, ``rtg-smart-exploratory``: return-conditioned on its Sampled Replay
-  (``DATA/replay/<task>``).
+- ``bc-*``: BC on the task's 20 expert episodes (``DATA/demos/<task>``) from random weights
+  (Scratch), a zoo checkpoint (``smart-exploratory``, ``smart-random``) or a baseline's
+  pretraining that the grid runs itself on the same Exploratory data with the zoo's recipe
+  (:func:`smart_agents.pretrain.recipe_config`): ACL, a Decision Transformer, and CT-single
+  (SMART on the task's own Exploratory data, ``DATA/exploratory-single/<task>``);
+- ``rtg-*``: return-conditioned on the task's Sampled Replay (``DATA/replay/<task>``);
+- ``sac-cnn``: Stable-Baselines3 SAC with ``CnnPolicy``, online, for as many env steps as the
+  BC data holds.
 
 Scratch keeps the pretrained checkpoint's architecture (``scratch=True``), so a method and its
 baseline differ only in their starting weights. Scores: mean return over the episodes, normalised
 by the catalog's expert score; over seeds, their mean and standard deviation; relative
-improvement ``(method - scratch) / scratch`` of the seed means.
+improvement ``(method - scratch) / scratch`` of the seed means, against the Scratch of the
+method's family (``sac-cnn``: BC's, whose data holds its env steps).
 """
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import json
+import shutil
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -34,21 +42,69 @@ from typing import Any
 
 import numpy as np
 
-from smart_agents.catalog import get_task
+from smart_agents.catalog import PAPER_PRETRAIN_TASKS, PAPER_TASKS, get_task
+from smart_agents.data import layout
 from smart_agents.files import atomic_write_text
 
 RESULTS = "results.json"
-# method: (finetuning method, starting checkpoint, from scratch)
-METHODS: dict[str, tuple[str, str, bool]] = {
-    "bc-scratch": ("bc", "smart-exploratory", True),
-    "bc-smart-exploratory": ("bc", "smart-exploratory", False),
-    "bc-smart-random": ("bc", "smart-random", False),
-    "rtg-scratch": ("rtg", "smart-exploratory", True),
-    "rtg-smart-exploratory": ("rtg", "smart-exploratory", False),
+PRETRAINED = "pretrained"  # under --out: the starts the grid pretrains, kept with the results
+# The baselines' four tasks: one pretraining task, one unseen task, both unseen domains.
+BASELINE_TASKS = ("cartpole-swingup", "walker-walk", "pendulum-swingup", "finger-spin")
+EVAL_SEED = 100_000  # final evaluation episodes, apart from training's and validation's seeds
+LEARNERS = ("ct", "dt", "sac")
+
+
+@dataclass(frozen=True)
+class Method:
+    """A column of the grid: how a policy for a task is learned.
+
+    ``family`` is the data ("bc": expert demos, "rtg": Sampled Replay) and the Scratch the
+    method is compared with; ``start`` a zoo checkpoint or one of :data:`GRID_STARTS`;
+    ``learner`` "ct" (Control Transformer finetuning), "dt" (Decision Transformer finetuning)
+    or "sac" (SB3 SAC online, no start); ``tasks`` limits the method to some tasks.
+    """
+
+    family: str
+    start: str | None
+    scratch: bool = False
+    learner: str = "ct"
+    tasks: tuple[str, ...] | None = None
+
+    def __post_init__(self) -> None:
+        if self.family not in layout.DOWNSTREAM_KINDS:
+            raise ValueError(f"family must be one of {tuple(layout.DOWNSTREAM_KINDS)}")
+        if self.learner not in LEARNERS:
+            raise ValueError(f"learner must be one of {LEARNERS}, got {self.learner!r}")
+
+
+METHODS: dict[str, Method] = {
+    "bc-scratch": Method("bc", "smart-exploratory", scratch=True),
+    "bc-smart-exploratory": Method("bc", "smart-exploratory"),
+    "bc-smart-random": Method("bc", "smart-random"),
+    "rtg-scratch": Method("rtg", "smart-exploratory", scratch=True),
+    "rtg-smart-exploratory": Method("rtg", "smart-exploratory"),
+    "bc-ct-single": Method("bc", "ct-single", tasks=BASELINE_TASKS),
+    "bc-dt": Method("bc", "dt-exploratory", learner="dt", tasks=BASELINE_TASKS),
+    "bc-acl": Method("bc", "acl-exploratory", tasks=BASELINE_TASKS),
+    "sac-cnn": Method("bc", None, learner="sac", tasks=BASELINE_TASKS),
 }
 SCRATCH = {"bc": "bc-scratch", "rtg": "rtg-scratch"}
-DATA_SUBDIR = {"bc": "demos", "rtg": "replay"}
-EVAL_SEED = 100_000  # final evaluation episodes, apart from training's and validation's seeds
+
+
+@dataclass(frozen=True)
+class GridStart:
+    """A start the grid pretrains: ``method`` (a registered pretraining method) on the five
+    pretraining tasks' Exploratory data, or (``single_task``) on the task's own."""
+
+    method: str
+    single_task: bool = False
+
+
+GRID_STARTS = {
+    "acl-exploratory": GridStart("acl"),
+    "dt-exploratory": GridStart("dt"),
+    "ct-single": GridStart("smart", single_task=True),
+}
 
 
 @dataclass(frozen=True)
@@ -78,26 +134,96 @@ class Recipe:
     overrides: dict[str, Any] = field(default_factory=dict)  # more TrainConfig fields
 
 
+@dataclass
+class GridConfig:
+    """Where the grid reads data, keeps training state and writes results, and the budget of
+    the starts it pretrains itself (:data:`GRID_STARTS`): the zoo's, unless a smoke run
+    shrinks it."""
+
+    data: Path = Path("data")
+    out: Path = Path("results")
+    runs: Path = Path("runs/paper-table")
+    pretrain_steps: int | None = None
+    pretrain_preset: str | None = None
+    pretrain_overrides: dict[str, Any] = field(default_factory=dict)  # more TrainConfig fields
+
+
 def grid(tasks: Sequence[str], methods: Sequence[str], seeds: Sequence[int]) -> list[Run]:
+    """Every (task, method, seed) asked for, seed by seed; a method limited to some tasks
+    (``Method.tasks``) skips the others."""
     unknown = sorted(set(methods) - set(METHODS))
     if unknown:
         raise ValueError(f"unknown method(s) {unknown}; known: {', '.join(METHODS)}")
-    return [Run(get_task(t).name, m, int(s)) for t in tasks for m in methods for s in seeds]
+    names = [get_task(t).name for t in tasks]
+    return [
+        Run(t, m, int(s))
+        for s in seeds
+        for t in names
+        for m in methods
+        if METHODS[m].tasks is None or t in METHODS[m].tasks
+    ]
 
 
-def run_one(run: Run, recipe: Recipe, data: Path, out: Path) -> dict[str, Any]:
-    """Finetune and evaluate one grid cell; returns (and writes) its results.json payload."""
-    from smart_agents.evaluate import evaluate, write_results_json
-    from smart_agents.finetune import FinetuneConfig, finetune
-    from smart_agents.policy import SMARTPolicy
+def start_checkpoint(method: Method, task: str, grid_cfg: GridConfig) -> str | None:
+    """Where ``method`` starts on ``task``: its zoo name, or the folder of a grid start,
+    pretrained here (resumably) the first time a cell needs it."""
+    from smart_agents.pretrain import RECIPE_PRESET, RECIPE_STEPS, pretrain, recipe_config
+
+    if method.start not in GRID_STARTS:
+        return method.start
+    start = GRID_STARTS[method.start]
+    name = f"{method.start}-{task}" if start.single_task else method.start
+    kept = grid_cfg.out / PRETRAINED / name
+    if (kept / "config.json").is_file():
+        return str(kept)
+    steps = grid_cfg.pretrain_steps or RECIPE_STEPS
+    if start.single_task:
+        single = layout.single_task(grid_cfg.data, task)
+        if not layout.is_finished(single):
+            raise FileNotFoundError(
+                f"{single}: no finished single-task Exploratory data (make it with "
+                f"`python examples/build_zoo.py --stages single --tasks {task}`)"
+            )
+        # One task's data of the mixture's five: as many passes over it in a fifth the steps.
+        datasets, steps, weights = [single], steps // len(PAPER_PRETRAIN_TASKS), None
+    else:
+        datasets, weights = layout.pretraining_datasets(grid_cfg.data, "exploratory"), "paper"
+    cfg = recipe_config(
+        datasets,
+        grid_cfg.runs / PRETRAINED / name,
+        method=start.method,
+        steps=steps,
+        preset=grid_cfg.pretrain_preset or RECIPE_PRESET,
+        weights=weights,
+        **grid_cfg.pretrain_overrides,
+    )
+    last = pretrain(cfg, resume=True, command=f"smart-agents paper-table (the {name} start)")
+    tmp = kept.with_name(kept.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(last, tmp)
+    tmp.rename(kept)
+    return str(kept)
+
+
+def train_curve(run_dir: Path) -> dict[str, list[float]]:
+    """The training and validation losses a finetuning run logged, for the report's curves."""
+    curve: dict[str, list[float]] = {}
+    for name, column in (("log.csv", "loss"), ("val.csv", "val_loss")):
+        path = run_dir / name
+        if path.is_file():
+            with path.open() as f:
+                rows = [r for r in csv.DictReader(f) if r.get(column)]
+            curve[f"{column}_step"] = [float(r["step"]) for r in rows]
+            curve[column] = [round(float(r[column]), 6) for r in rows]
+    return curve
+
+
+def _train_config(run: Run, recipe: Recipe, folder: Path):
     from smart_agents.train import TrainConfig
 
-    method, checkpoint, scratch = METHODS[run.method]
-    folder = run.folder(out)
-    epochs = 1
-    train = TrainConfig(
-        out_dir=str(folder / "train"),
-        epochs=epochs,
+    return TrainConfig(
+        out_dir=str(folder),
+        epochs=1,
         steps_per_epoch=recipe.steps,
         batch_size=recipe.batch_size,
         lr=recipe.lr,
@@ -108,22 +234,58 @@ def run_one(run: Run, recipe: Recipe, data: Path, out: Path) -> dict[str, Any]:
         early_stop_patience=recipe.early_stop_patience,
         **recipe.overrides,
     )
+
+
+def learn(run: Run, recipe: Recipe, grid_cfg: GridConfig) -> Path:
+    """Train one cell's policy; returns the folder of its last checkpoint."""
+    method = METHODS[run.method]
+    dataset = layout.downstream(grid_cfg.data, method.family, run.task)
+    work = grid_cfg.runs / run.task / run.method / f"seed{run.seed}"
+    if method.learner == "sac":
+        from smart_agents.baselines.sb3 import POLICY_DIR, steps_in_dataset, train_sb3
+
+        train_sb3("sac", run.task, steps_in_dataset(dataset), seed=run.seed, out_dir=work)
+        return work / POLICY_DIR
+    start = start_checkpoint(method, run.task, grid_cfg)
+    train = _train_config(run, recipe, work)
+    if method.learner == "dt":
+        from smart_agents.baselines.dt import finetune_dt
+
+        return finetune_dt(
+            start,
+            dataset,
+            train,
+            augment_shift=recipe.augment_shift,
+            body_lr_scale=recipe.body_lr_scale,
+            resume=True,
+        )
+    from smart_agents.finetune import FinetuneConfig, finetune
+
     cfg = FinetuneConfig(
         task=run.task,
-        dataset=str(data / DATA_SUBDIR[method] / run.task),
-        checkpoint=checkpoint,
-        scratch=scratch,
-        method=method,
+        dataset=str(dataset),
+        checkpoint=start,
+        scratch=method.scratch,
+        method=method.family,
         eval_episodes=0,  # the score is the last checkpoint's: nothing is picked on returns
         body_lr_scale=recipe.body_lr_scale,
         augment_shift=recipe.augment_shift,
         train=train,
     )
+    return finetune(cfg, resume=True).last
+
+
+def run_one(run: Run, recipe: Recipe, grid_cfg: GridConfig) -> dict[str, Any]:
+    """Train and evaluate one grid cell; returns (and writes) its results.json payload."""
+    from smart_agents.baselines.cli import load_any_policy
+    from smart_agents.evaluate import evaluate, write_results_json
+
     t0 = time.perf_counter()
-    result = finetune(cfg, resume=True)
+    last = learn(run, recipe, grid_cfg)
     train_s = time.perf_counter() - t0
-    policy = SMARTPolicy.from_pretrained(result.last, task=run.task)
+    policy = load_any_policy(str(last), task=run.task)
     evaluation = evaluate(policy, run.task, n_episodes=recipe.episodes, seed=EVAL_SEED)
+    folder = run.folder(grid_cfg.out)
     write_results_json(
         folder / RESULTS,
         {run.method: evaluation},
@@ -131,25 +293,27 @@ def run_one(run: Run, recipe: Recipe, data: Path, out: Path) -> dict[str, Any]:
         method=run.method,
         seed=run.seed,
         recipe=dataclasses.asdict(recipe),
-        checkpoint=str(result.last),
+        start=None if METHODS[run.method].learner == "sac" else METHODS[run.method].start,
+        checkpoint=str(last),
         train_wall_time_s=round(train_s, 1),
+        curve=train_curve(last.parent),
     )
     return json.loads((folder / RESULTS).read_text())
 
 
 def run_grid(
-    runs: Sequence[Run], recipe: Recipe, data: Path, out: Path, progress: bool = True
+    runs: Sequence[Run], recipe: Recipe, grid_cfg: GridConfig, progress: bool = True
 ) -> None:
     """Run every cell without a results.json, printing one line per cell."""
     for i, run in enumerate(runs, 1):
-        done = run.folder(out) / RESULTS
+        done = run.folder(grid_cfg.out) / RESULTS
         label = f"[{i}/{len(runs)}] {run.task} {run.method} seed {run.seed}"
         if done.is_file():
             if progress:
                 print(f"{label}: done")
             continue
         t0 = time.perf_counter()
-        payload = run_one(run, recipe, data, out)
+        payload = run_one(run, recipe, grid_cfg)
         r = payload["results"][run.method]
         if progress:
             print(
@@ -180,7 +344,7 @@ def summarize(scores: dict[tuple[str, str], dict[int, float]]) -> list[dict[str,
     rows = []
     for (task, method), by_seed in sorted(scores.items()):
         values = np.array(list(by_seed.values()))
-        scratch = scores.get((task, SCRATCH[METHODS[method][0]]))
+        scratch = scores.get((task, SCRATCH[METHODS[method].family]))
         rel = None
         if scratch and method not in SCRATCH.values():
             base = float(np.mean(list(scratch.values())))
@@ -198,24 +362,16 @@ def summarize(scores: dict[tuple[str, str], dict[int, float]]) -> list[dict[str,
     return rows
 
 
-def report(out: Path) -> Path | None:
-    """Write ``paper_table.md`` and ``paper_table.png`` from the results under ``out``."""
-    rows = summarize(collect_results(out))
-    if not rows:
-        return None
-    methods = list(dict.fromkeys(r["method"] for r in rows))
-    tasks = list(dict.fromkeys(r["task"] for r in rows))
+def _ordered(names, order: Sequence[str]) -> list[str]:
+    """``names`` in ``order`` first (the paper's task order, METHODS' order), then the rest."""
+    names = set(names)
+    return [n for n in order if n in names] + sorted(names - set(order))
+
+
+def _table(rows: list[dict[str, Any]], methods: list[str]) -> list[str]:
+    tasks = _ordered((r["task"] for r in rows), PAPER_TASKS)
     cell = {(r["task"], r["method"]): r for r in rows}
-    lines = [
-        "# The comparison",
-        "",
-        "Normalised score (return / the catalog's expert score) of the last checkpoint over "
-        "50 fresh episodes: mean ± std over seeds (relative improvement over Scratch). Made by "
-        "`smart-agents paper-table`.",
-        "",
-        "| task | " + " | ".join(methods) + " |",
-        "|---|" + "---:|" * len(methods),
-    ]
+    lines = ["| task | " + " | ".join(methods) + " |", "|---|" + "---:|" * len(methods)]
     for task in tasks:
         cells = []
         for m in methods:
@@ -228,7 +384,33 @@ def report(out: Path) -> Path | None:
             n = f" [{len(r['seeds'])}]" if len(r["seeds"]) < 3 else ""
             cells.append(f"{r['mean']:.3f} ± {r['std']:.3f}{extra}{n}")
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
-    lines += ["", "[n]: only n seeds so far.", ""]
+    means = []
+    for m in methods:
+        values = [cell[(t, m)]["mean"] for t in tasks if (t, m) in cell]
+        means.append(f"{np.mean(values):.3f} ({len(values)})" if values else "-")
+    lines.append("| **mean (tasks)** | " + " | ".join(means) + " |")
+    return lines
+
+
+def report(out: Path) -> Path | None:
+    """Write ``paper_table.md``, ``paper_table.png`` and ``finetuning_curves.png`` from the
+    results under ``out``."""
+    rows = summarize(collect_results(out))
+    if not rows:
+        return None
+    methods = _ordered((r["method"] for r in rows), list(METHODS))
+    lines = [
+        "# The comparison",
+        "",
+        "Normalised score (return / the catalog's expert score) of the last checkpoint over "
+        "50 fresh episodes: mean ± std over seeds (relative improvement over the family's "
+        "Scratch). [n]: only n seeds so far. Made by `smart-agents paper-table`.",
+    ]
+    for family, title in (("bc", "BC from 20 expert episodes"), ("rtg", "RTG from Sampled Replay")):
+        columns = [m for m in methods if METHODS[m].family == family]
+        if columns:
+            lines += ["", f"## {title}", "", *_table(rows, columns)]
+    lines.append("")
     for method in methods:
         rels = [r["relative_improvement"] for r in rows if r["method"] == method]
         rels = [x for x in rels if x is not None]
@@ -241,30 +423,76 @@ def report(out: Path) -> Path | None:
     path = out / "paper_table.md"
     atomic_write_text(path, "\n".join(lines) + "\n")
     plot_grid(rows, out / "paper_table.png")
+    plot_curves(out, out / "finetuning_curves.png")
     return path
 
 
 def plot_grid(rows: list[dict[str, Any]], path: Path) -> Path:
-    """Per-task bars of each method's seed mean, with every seed as a dot."""
-    from smart_agents.evaluate import _figure
+    """Per-task bars of each method's seed mean, with every seed as a dot; one panel per family."""
+    from matplotlib.figure import Figure
 
     scores = collect_results(path.parent)
-    tasks = list(dict.fromkeys(r["task"] for r in rows))
-    methods = list(dict.fromkeys(r["method"] for r in rows))
-    fig, ax = _figure(max(6.0, 1.2 * len(tasks) * max(1, len(methods)) / 2), 4.0)
-    width = 0.8 / len(methods)
-    for j, method in enumerate(methods):
-        xs = np.arange(len(tasks)) + (j - (len(methods) - 1) / 2) * width
-        means = [np.mean(list(scores.get((t, method), {}).values()) or [np.nan]) for t in tasks]
-        ax.bar(xs, means, width, label=method)
-        for x, t in zip(xs, tasks):
-            seeds = list(scores.get((t, method), {}).values())
-            ax.scatter([x] * len(seeds), seeds, s=8, color="black", zorder=3)
-    ax.set_xticks(np.arange(len(tasks)), tasks, rotation=30, ha="right")
-    ax.set_ylabel("normalised score")
-    ax.legend(fontsize=7)
-    ax.grid(axis="y", alpha=0.3)
+    families = [f for f in SCRATCH if any(METHODS[r["method"]].family == f for r in rows)]
+    tasks = _ordered((r["task"] for r in rows), PAPER_TASKS)
+    fig = Figure(figsize=(max(6.0, 1.1 * len(tasks)), 3.2 * len(families)), layout="constrained")
+    axes = fig.subplots(len(families), 1, squeeze=False)[:, 0]
+    for ax, family in zip(axes, families):
+        methods = _ordered(
+            (r["method"] for r in rows if METHODS[r["method"]].family == family), list(METHODS)
+        )
+        width = 0.8 / len(methods)
+        for j, method in enumerate(methods):
+            xs = np.arange(len(tasks)) + (j - (len(methods) - 1) / 2) * width
+            by_task = [list(scores.get((t, method), {}).values()) for t in tasks]
+            ax.bar(xs, [np.mean(v) if v else np.nan for v in by_task], width, label=method)
+            for x, seeds in zip(xs, by_task):
+                ax.scatter([x] * len(seeds), seeds, s=8, color="black", zorder=3)
+        ax.set_xticks(np.arange(len(tasks)), tasks, rotation=30, ha="right")
+        ax.set_ylabel("normalised score")
+        ax.set_title(family.upper(), fontsize=9)
+        ax.legend(fontsize=7, ncol=2)
+        ax.grid(axis="y", alpha=0.3)
     fig.savefig(path, dpi=120)
+    return path
+
+
+def plot_curves(out: Path, path: Path) -> Path | None:
+    """Finetuning curves: each cell's validation loss (else its training loss) against the
+    step, one panel per task, one colour per method, one line per seed."""
+    from matplotlib.figure import Figure
+
+    curves: dict[str, list[tuple[str, list[float], list[float]]]] = {}
+    for file in sorted(out.glob(f"*/*/seed*/{RESULTS}")):
+        payload = json.loads(file.read_text())
+        curve = payload.get("curve") or {}
+        key = "val_loss" if curve.get("val_loss") else "loss"
+        if curve.get(key):
+            curves.setdefault(payload["task"], []).append(
+                (payload["method"], curve[f"{key}_step"], curve[key])
+            )
+    if not curves:
+        return None
+    tasks = _ordered(curves, PAPER_TASKS)
+    cols = min(5, len(tasks))
+    rows_n = -(-len(tasks) // cols)
+    fig = Figure(figsize=(3.0 * cols, 2.6 * rows_n), layout="constrained")
+    axes = fig.subplots(rows_n, cols, squeeze=False).ravel()
+    colours = {m: f"C{i}" for i, m in enumerate(METHODS)}
+    for ax, task in zip(axes, tasks):
+        seen = set()
+        for method, steps, values in curves[task]:
+            label = None if method in seen else method
+            seen.add(method)
+            ax.plot(steps, values, color=colours.get(method), lw=0.8, alpha=0.8, label=label)
+        ax.set_title(task, fontsize=9)
+        ax.set_yscale("log")
+        ax.set_xlabel("step", fontsize=8)
+        ax.tick_params(labelsize=7)
+    for ax in axes[len(tasks) :]:
+        ax.set_visible(False)
+    axes[0].set_ylabel("validation (else training) loss", fontsize=8)
+    axes[0].legend(fontsize=6)
+    fig.savefig(path, dpi=110)
     return path
 
 
@@ -272,20 +500,27 @@ def plot_grid(rows: list[dict[str, Any]], path: Path) -> Path:
 
 
 def add_paper_table(subparsers) -> None:
-    from smart_agents.catalog import task_names
-
     p = subparsers.add_parser(
         "paper-table",
         help="the paper's comparison grid (resumable), then its report",
         description=__doc__.splitlines()[0],
     )
-    p.add_argument("--out", default="results")
-    p.add_argument("--data", default="data", help="holds demos/<task> and replay/<task>")
-    default_tasks = task_names("pretrain") + task_names("unseen-task") + task_names("unseen-domain")
-    p.add_argument("--tasks", nargs="+", default=default_tasks)
+    p.add_argument("--out", default=str(GridConfig.out), help="results.json files and the report")
+    p.add_argument("--data", default=str(GridConfig.data), help="the zoo's datasets (build_zoo)")
+    p.add_argument("--runs", default=str(GridConfig.runs), help="training state, not committed")
+    p.add_argument("--tasks", nargs="+", default=list(PAPER_TASKS))
     p.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     p.add_argument("--report-only", action="store_true", help="only regenerate the report")
+    p.add_argument(
+        "--pretrain-steps",
+        type=int,
+        default=None,
+        help="the grid's own starts (default: the zoo's)",
+    )
+    p.add_argument(
+        "--pretrain-preset", default=None, help="the grid's own starts (default: the zoo's)"
+    )
     for f in dataclasses.fields(Recipe):
         if f.name != "overrides":
             p.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default)
@@ -302,7 +537,10 @@ def cmd_paper_table(args) -> int:
                 if f.name != "overrides"
             }
         )
-        run_grid(grid(args.tasks, args.methods, args.seeds), recipe, Path(args.data), out)
+        grid_cfg = GridConfig(
+            Path(args.data), out, Path(args.runs), args.pretrain_steps, args.pretrain_preset
+        )
+        run_grid(grid(args.tasks, args.methods, args.seeds), recipe, grid_cfg)
     path = report(out)
     print(f"report: {path}" if path else f"no results under {out} yet")
     return 0

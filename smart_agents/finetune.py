@@ -311,20 +311,25 @@ def add_finetune(subparsers) -> None:
     p.add_argument("--auxiliary", action="store_true", help="add SMART's pretraining terms")
     add_eval_arguments(p, FinetuneConfig.eval_episodes)
     p.add_argument("--target-return", type=float, default=None, help="RTG (default: expert score)")
-    p.add_argument(
+    add_recipe_arguments(p)
+    add_train_arguments(p, TrainConfig(epochs=DOWNSTREAM_EPOCHS))
+    p.set_defaults(func=run_finetune)
+
+
+def add_recipe_arguments(parser) -> None:
+    """The finetuning recipe's knobs besides the training flags (SMART's and DT's finetuning)."""
+    parser.add_argument(
         "--body-lr-scale",
         type=float,
         default=FinetuneConfig.body_lr_scale,
-        help="a pretrained body's learning rate as a fraction of the new head's",
+        help="pretrained weights' learning rate as a fraction of new weights' (the head's)",
     )
-    p.add_argument(
+    parser.add_argument(
         "--augment-shift",
         type=int,
         default=FinetuneConfig.augment_shift,
         help="random-shift augmentation of the frames, in pixels (0: none)",
     )
-    add_train_arguments(p, TrainConfig(epochs=DOWNSTREAM_EPOCHS))
-    p.set_defaults(func=run_finetune)
 
 
 def add_eval_arguments(parser, episodes: int) -> None:

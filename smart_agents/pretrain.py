@@ -124,6 +124,53 @@ class PretrainConfig:
     context_len: int = 30  # the model's, unless model_overrides sets it
 
 
+# The zoo's pretraining recipe (smart-exploratory, smart-random), which the comparison's
+# pretrained baselines (ACL, DT, CT-single) share so that only the method differs. The small
+# preset because it fits the budget: ~1 s per step of batch 64 on two CPU cores, so 8,000 steps
+# (15.4M window-frames) take ~2.2 hours; the paper preset's would take ~6 hours.
+RECIPE_PRESET = "small"
+RECIPE_STEPS = 8_000
+RECIPE_BATCH = 64
+RECIPE_EPOCHS = 10  # the paper's curriculum epochs
+RECIPE_HOLDOUT = 0.05  # of each dataset's episodes, for the validation loss
+RECIPE_VAL_POINTS = 40  # validation losses logged over a run
+RECIPE_CHECKPOINT_EVERY = 100
+
+
+def recipe_config(
+    datasets: Sequence[str | os.PathLike],
+    out_dir: str | os.PathLike,
+    *,
+    method: str = DEFAULT_METHOD,
+    steps: int = RECIPE_STEPS,
+    preset: str = RECIPE_PRESET,
+    weights: str | list[float] | None = "paper",
+    **train_overrides: Any,
+) -> PretrainConfig:
+    """The shared recipe for ``steps`` steps of ``method`` on ``datasets``, run in ``out_dir``
+    (``train_overrides``: other ``TrainConfig`` fields, e.g. a smoke run's ``num_workers``)."""
+    if steps < RECIPE_EPOCHS:
+        raise ValueError(f"steps must be at least the {RECIPE_EPOCHS} epochs, got {steps}")
+    recipe = {
+        "out_dir": os.fspath(out_dir),
+        "epochs": RECIPE_EPOCHS,
+        "steps_per_epoch": steps // RECIPE_EPOCHS,
+        "batch_size": RECIPE_BATCH,
+        "holdout": RECIPE_HOLDOUT,
+        "val_every": max(1, steps // RECIPE_VAL_POINTS),
+        "checkpoint_every": RECIPE_CHECKPOINT_EVERY,
+        "log_every": 20,
+    }
+    train = TrainConfig(**{**recipe, **train_overrides})
+    return PretrainConfig(
+        [os.fspath(d) for d in datasets],
+        method=method,
+        model_preset=preset,
+        weights=weights,
+        train=train,
+    )
+
+
 def pretrain(cfg: PretrainConfig, resume: bool = False, command: str | None = None) -> Path:
     """Pretrain with ``cfg.method``; returns the ``last/`` checkpoint folder."""
     method = get_method(cfg.method)
@@ -290,6 +337,7 @@ __all__ = [
     "pretrain",
     "pretrain_config_from_args",
     "pretrain_with",
+    "recipe_config",
     "register_method",
     "run_pretrain",
 ]

@@ -1,4 +1,5 @@
-"""The comparison grid: one cell end to end, resuming by skipping, and the report."""
+"""The comparison grid: cells of every learner end to end, the starts it pretrains once,
+resuming by skipping, and the report."""
 
 from __future__ import annotations
 
@@ -7,8 +8,11 @@ import json
 import pytest
 from data_helpers import write_synthetic
 
+from smart_agents.catalog import PAPER_PRETRAIN_TASKS
 from smart_agents.comparison import (
+    PRETRAINED,
     RESULTS,
+    GridConfig,
     Recipe,
     Run,
     collect_results,
@@ -17,6 +21,10 @@ from smart_agents.comparison import (
     run_grid,
     summarize,
 )
+from smart_agents.data import layout
+
+TINY = 36  # the smallest frame the CNN takes
+QUICK = {"num_workers": 0, "threads": 1}
 
 
 def _fake_result(out, task, method, seed, score):
@@ -51,8 +59,16 @@ def test_report_gives_seed_means_and_the_improvement_over_scratch(tmp_path):
     assert (tmp_path / "paper_table.png").stat().st_size > 0
 
 
-def test_grid_rejects_unknown_methods():
-    assert len(grid(["walker-walk"], ["bc-scratch"], [0, 1])) == 2
+def test_the_grid_goes_seed_by_seed_and_runs_baselines_only_on_their_tasks():
+    runs = grid(["walker-walk", "cartpole-balance"], ["bc-scratch", "bc-dt"], [0, 1])
+    assert [(r.seed, r.task, r.method) for r in runs] == [
+        (0, "walker-walk", "bc-scratch"),
+        (0, "walker-walk", "bc-dt"),
+        (0, "cartpole-balance", "bc-scratch"),
+        (1, "walker-walk", "bc-scratch"),
+        (1, "walker-walk", "bc-dt"),
+        (1, "cartpole-balance", "bc-scratch"),
+    ]
     with pytest.raises(ValueError, match="unknown method"):
         grid(["walker-walk"], ["bc-magic"], [0])
 
@@ -60,13 +76,78 @@ def test_grid_rejects_unknown_methods():
 def test_a_cell_trains_evaluates_its_last_checkpoint_and_is_skipped_when_done(tmp_path, capsys):
     data = tmp_path / "data"
     write_synthetic(data / "demos" / "cartpole-balance", "cartpole-balance", [40, 40], size=84)
-    recipe = Recipe(steps=2, batch_size=2, episodes=1, overrides={"num_workers": 0, "threads": 1})
+    recipe = Recipe(steps=2, batch_size=2, episodes=1, overrides=QUICK)
+    cfg = GridConfig(data, tmp_path / "results", tmp_path / "runs")
     runs = grid(["cartpole-balance"], ["bc-scratch"], [0])
-    run_grid(runs, recipe, data, tmp_path / "results")
-    payload = json.loads((runs[0].folder(tmp_path / "results") / RESULTS).read_text())
+    run_grid(runs, recipe, cfg)
+    payload = json.loads((runs[0].folder(cfg.out) / RESULTS).read_text())
     r = payload["results"]["bc-scratch"]
     assert r["n_episodes"] == 1 and payload["checkpoint"].endswith("last")
-    assert payload["recipe"]["steps"] == 2
+    assert payload["recipe"]["steps"] == 2 and payload["start"] == "smart-exploratory"
+    assert not list(cfg.out.rglob("*.safetensors"))  # training state stays under runs/
     capsys.readouterr()
-    run_grid(runs, recipe, data, tmp_path / "results")
+    run_grid(runs, recipe, cfg)
     assert "done" in capsys.readouterr().out
+
+
+def _tiny_grid(tmp_path, **pretrain) -> GridConfig:
+    return GridConfig(
+        tmp_path / "data",
+        tmp_path / "results",
+        tmp_path / "runs",
+        pretrain_preset="tiny",
+        pretrain_overrides={"batch_size": 4, **QUICK},
+        **pretrain,
+    )
+
+
+def test_a_start_the_grid_pretrains_is_made_once_and_kept_with_the_results(tmp_path, monkeypatch):
+    from smart_agents import pretrain as pretrain_module
+
+    cfg = _tiny_grid(tmp_path, pretrain_steps=50)  # CT-single: a fifth of it, 10 steps
+    task = "cartpole-swingup"
+    write_synthetic(layout.single_task(cfg.data, task), task, [40, 40, 40], size=TINY)
+    write_synthetic(layout.downstream(cfg.data, "bc", task), task, [40, 40], size=TINY)
+    calls = []
+    real = pretrain_module.pretrain
+    monkeypatch.setattr(
+        pretrain_module, "pretrain", lambda c, **kw: calls.append(c) or real(c, **kw)
+    )
+    recipe = Recipe(steps=2, batch_size=2, episodes=1, holdout=0.5, val_every=1, overrides=QUICK)
+    run_grid(grid([task], ["bc-ct-single"], [0, 1]), recipe, cfg, progress=False)
+    assert len(calls) == 1  # the second seed reuses the start
+    assert calls[0].train.steps_per_epoch * calls[0].train.epochs == 10
+    kept = cfg.out / PRETRAINED / f"ct-single-{task}"
+    assert json.loads((kept / "config.json").read_text())["tasks"] == [task]
+    payload = json.loads(Run(task, "bc-ct-single", 1).folder(cfg.out).joinpath(RESULTS).read_text())
+    assert payload["start"] == "ct-single" and len(payload["curve"]["val_loss"]) == 2
+    table = report(cfg.out).read_text()
+    assert "## BC from 20 expert episodes" in table and "bc-ct-single" in table
+    assert (cfg.out / "finetuning_curves.png").stat().st_size > 0
+
+
+def test_a_start_needs_its_data_and_says_which_command_makes_it(tmp_path):
+    cfg = _tiny_grid(tmp_path)
+    task = "walker-walk"
+    write_synthetic(layout.downstream(cfg.data, "bc", task), task, [40, 40], size=TINY)
+    with pytest.raises(FileNotFoundError, match="build_zoo.py --stages single --tasks walker-walk"):
+        run_grid(grid([task], ["bc-ct-single"], [0]), Recipe(steps=1), cfg, progress=False)
+    with pytest.raises(FileNotFoundError, match="--stages exploratory"):
+        run_grid(grid([task], ["bc-acl"], [0]), Recipe(steps=1), cfg, progress=False)
+
+
+def test_decision_transformer_and_online_sac_cells_run_end_to_end(tmp_path):
+    cfg = _tiny_grid(tmp_path, pretrain_steps=10)
+    for t in PAPER_PRETRAIN_TASKS:
+        for seed in layout.EXPLORATORY_SEEDS:
+            write_synthetic(layout.exploratory(cfg.data, t, seed), t, [40, 40], size=TINY)
+    task = "finger-spin"  # an unseen domain: DT draws a fresh action tokenizer and head
+    write_synthetic(layout.downstream(cfg.data, "bc", task), task, [40, 40], size=TINY)
+    recipe = Recipe(steps=2, batch_size=2, episodes=1, augment_shift=2, overrides=QUICK)
+    run_grid(grid([task], ["bc-dt", "sac-cnn"], [0]), recipe, cfg, progress=False)
+    dt = json.loads(Run(task, "bc-dt", 0).folder(cfg.out).joinpath(RESULTS).read_text())
+    assert dt["start"] == "dt-exploratory" and dt["results"]["bc-dt"]["n_episodes"] == 1
+    pretrained = json.loads((cfg.out / PRETRAINED / "dt-exploratory" / "config.json").read_text())
+    assert sorted(pretrained["tasks"]) == sorted(PAPER_PRETRAIN_TASKS)
+    sac = json.loads(Run(task, "sac-cnn", 0).folder(cfg.out).joinpath(RESULTS).read_text())
+    assert sac["start"] is None and sac["results"]["sac-cnn"]["n_episodes"] == 1

@@ -30,7 +30,7 @@ from smart_agents.train import (
 
 def add_baseline(subparsers) -> None:
     """Register ``smart-agents baseline {dt-pretrain,dt-finetune,acl-pretrain,sb3,evaluate,table}``."""
-    from smart_agents.finetune import DOWNSTREAM_EPOCHS, add_eval_arguments
+    from smart_agents.finetune import DOWNSTREAM_EPOCHS, add_eval_arguments, add_recipe_arguments
 
     p = subparsers.add_parser(
         "baseline",
@@ -55,6 +55,7 @@ def add_baseline(subparsers) -> None:
     src.add_argument("--scratch", action="store_true", help="a randomly initialised DT")
     add_model_arguments(ft)
     add_eval_arguments(ft, episodes=0)
+    add_recipe_arguments(ft)
     add_train_arguments(ft, TrainConfig(epochs=DOWNSTREAM_EPOCHS))
     ft.set_defaults(func=cmd_dt_finetune)
 
@@ -146,6 +147,8 @@ def cmd_dt_finetune(args) -> int:
             model_preset=args.preset,
             model_overrides=parse_overrides(args.model, "--model"),
             context_len=args.context_len,
+            augment_shift=args.augment_shift,
+            body_lr_scale=args.body_lr_scale,
             resume=args.resume,
             command=command_line(),
         )

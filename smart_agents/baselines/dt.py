@@ -54,7 +54,7 @@ from smart_agents.model import (
     _init_weights,
     dataclass_from_dict,
 )
-from smart_agents.objectives import action_mse
+from smart_agents.objectives import action_mse, random_shift
 from smart_agents.policy import PixelPolicy, Slots
 from smart_agents.pretrain import pretrain_with, register_method
 from smart_agents.train import (
@@ -63,6 +63,7 @@ from smart_agents.train import (
     dataset_facts,
     model_config_for,
     open_datasets,
+    open_validation_windows,
     open_windows,
 )
 
@@ -245,6 +246,9 @@ class DTObjective:
 
     uses_momentum_encoder = False
 
+    def __init__(self, shift: int = 0):
+        self.shift = int(shift)  # random-shift augmentation of the frames, in pixels (finetuning)
+
     def __call__(
         self,
         model: DecisionTransformer,
@@ -256,6 +260,8 @@ class DTObjective:
         for key in ("obs", "actions", "action_mask", "rtg", "timestep"):
             if key not in batch:
                 raise ValueError(f"batch is missing {key!r}")
+        if self.shift and model.training:
+            batch = {**batch, "obs": random_shift(batch["obs"], self.shift, generator)}
         pred = model(batch["obs"], batch["actions"], batch["rtg"], batch["timestep"])
         loss = action_mse(pred, batch["actions"], batch["action_mask"])
         return {"action": loss, "loss": loss}
@@ -264,7 +270,7 @@ class DTObjective:
         return {}
 
     def to_dict(self) -> dict[str, Any]:
-        return {"kind": "decision-transformer"}
+        return {"kind": "decision-transformer", "shift": self.shift}
 
 
 # --------------------------------------------------------------------------------------------
@@ -407,10 +413,17 @@ def finetune_dt(
     model_preset: str = "paper",
     model_overrides: dict[str, Any] | None = None,
     context_len: int = 30,
+    augment_shift: int = 0,
+    body_lr_scale: float = 1.0,
     resume: bool = False,
     command: str | None = None,
 ) -> Path:
     """Finetune a DT checkpoint (or, with ``checkpoint=None``, a fresh DT) on one task's data.
+
+    The recipe's knobs are SMART finetuning's: ``augment_shift`` pixels of random shift,
+    ``body_lr_scale`` times the learning rate for pretrained weights (a new action space's
+    tokenizer and head train at the full rate), and ``train.holdout`` episodes held out for a
+    validation loss (early stopping and ``restore_best_val`` as ``train`` sets them).
 
     A task whose domain has a slice in the checkpoint's action layout keeps that layout and
     every weight; a new action space gets a fresh action tokenizer and head
@@ -426,6 +439,7 @@ def finetune_dt(
     train = train or TrainConfig()
     (data,) = open_datasets([dataset])
     spec = get_task(data.task)
+    fresh: tuple[str, ...] = ()  # weights drawn here, which train at the full rate
     if checkpoint is not None:
         model, source = load_dt_checkpoint(checkpoint)
         try:
@@ -434,6 +448,7 @@ def finetune_dt(
         except ActionSpaceError:
             layout = ActionSpaceLayout.from_tasks([spec.name])
             model.reinit_action_space(layout.dim)
+            fresh = ("action_tokenizer.", "action_head.")
         facts = dataset_facts([data], layout)
         if facts.render != source.render:
             raise ValueError(
@@ -454,6 +469,7 @@ def finetune_dt(
     windows, train, n_windows = open_windows(
         [data], model.config.context_len, train, layout=facts.layout
     )
+    validation = open_validation_windows([data], model.config.context_len, train, facts.layout)
     meta = DTCheckpointMeta(
         model=model.config,
         action_layout=facts.layout,
@@ -467,6 +483,8 @@ def finetune_dt(
             "dataset_windows": n_windows,
             "seed": train.seed,
             "lr": train.lr,
+            "augment_shift": augment_shift,
+            "body_lr_scale": body_lr_scale,
         },
     )
     if evaluator is None and eval_episodes > 0:
@@ -475,14 +493,17 @@ def finetune_dt(
             meta, spec, n_episodes=eval_episodes, num_envs=eval_envs, seed=seed
         )
     title = "Decision Transformer (finetuned)" if checkpoint else "Decision Transformer (scratch)"
+    body_scale = body_lr_scale if checkpoint is not None else 1.0
     trainer = Trainer(
         model,
-        DTObjective(),
+        DTObjective(shift=augment_shift),
         windows,
         train,
         meta,
         evaluator=evaluator,
         card=lambda m: model_card(m, title=title, command=command),
+        validation=validation,
+        lr_scale=lambda name: 1.0 if name.startswith(fresh) else body_scale,
     )
     return trainer.fit(resume=resume)
 
