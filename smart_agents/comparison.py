@@ -89,6 +89,8 @@ METHODS: dict[str, Method] = {
     "sac-cnn": Method("bc", None, learner="sac", tasks=BASELINE_TASKS),
 }
 SCRATCH = {"bc": "bc-scratch", "rtg": "rtg-scratch"}
+# The cell each task's zoo policy ``smart-exploratory-bc-<task>`` comes from.
+ZOO_POLICY = ("bc-smart-exploratory", 0)
 
 
 @dataclass(frozen=True)
@@ -146,6 +148,7 @@ class GridConfig:
     pretrain_steps: int | None = None
     pretrain_preset: str | None = None
     pretrain_overrides: dict[str, Any] = field(default_factory=dict)  # more TrainConfig fields
+    zoo: Path | None = None  # publish each task's zoo policy (ZOO_POLICY) here; None: do not
 
 
 def grid(tasks: Sequence[str], methods: Sequence[str], seeds: Sequence[int]) -> list[Run]:
@@ -315,12 +318,56 @@ def run_grid(
         t0 = time.perf_counter()
         payload = run_one(run, recipe, grid_cfg)
         r = payload["results"][run.method]
+        if grid_cfg.zoo is not None and (run.method, run.seed) == ZOO_POLICY:
+            publish(run, payload, grid_cfg.zoo)
         if progress:
             print(
                 f"{label}: return {r['mean']:.1f} ± {r['std']:.1f}, normalized "
                 f"{r['normalized_score']:.3f} ({(time.perf_counter() - t0) / 60:.1f} min)",
                 flush=True,
             )
+
+
+def zoo_policy_name(task: str) -> str:
+    method = METHODS[ZOO_POLICY[0]]
+    return f"{method.start}-{method.family}-{get_task(task).name}"
+
+
+def publish(run: Run, payload: dict[str, Any], zoo: Path) -> Path:
+    """Copy a cell's last checkpoint into ``zoo`` as ``smart-exploratory-bc-<task>`` and
+    register it (base ``smart-exploratory``), its measured score in its card and description."""
+    from smart_agents import zoo as registry
+    from smart_agents.files import replace_dir
+
+    method = METHODS[run.method]
+    name = zoo_policy_name(run.task)
+    folder = zoo / name
+    tmp = zoo / f"{name}.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(payload["checkpoint"], tmp, ignore=shutil.ignore_patterns("*.png"))
+    r = payload["results"][run.method]
+    score = (
+        f"return {r['mean']:.1f} ± {r['std']:.1f} over {r['n_episodes']} fresh episodes, "
+        f"normalised score {r['normalized_score']:.3f}"
+    )
+    card = tmp / "README.md"
+    card.write_text(
+        card.read_text().rstrip("\n")
+        + f"\n\n## In the comparison\n\nThe seed-{run.seed} `{run.method}` cell of "
+        f"`smart-agents paper-table` (`results/{run.task}/{run.method}/seed{run.seed}`): "
+        f"{score}.\n"
+    )
+    replace_dir(tmp, folder)
+    registry.register(
+        name,
+        folder,
+        f"{method.start} finetuned with {method.family.upper()} on {run.task} (20 expert "
+        f"episodes; seed {run.seed} of the comparison): {score}",
+        base=method.start,
+        task=run.task,
+        zoo_dir=zoo,
+    )
+    return folder
 
 
 # -- the report ------------------------------------------------------------------------------
@@ -513,6 +560,12 @@ def add_paper_table(subparsers) -> None:
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     p.add_argument("--report-only", action="store_true", help="only regenerate the report")
     p.add_argument(
+        "--zoo",
+        default=None,
+        help="where each task's smart-exploratory-bc-<task> goes (default: the package zoo)",
+    )
+    p.add_argument("--no-publish", action="store_true", help="leave the zoo as it is")
+    p.add_argument(
         "--pretrain-steps",
         type=int,
         default=None,
@@ -537,8 +590,15 @@ def cmd_paper_table(args) -> int:
                 if f.name != "overrides"
             }
         )
+        from smart_agents.resources import zoo_dir
+
         grid_cfg = GridConfig(
-            Path(args.data), out, Path(args.runs), args.pretrain_steps, args.pretrain_preset
+            Path(args.data),
+            out,
+            Path(args.runs),
+            args.pretrain_steps,
+            args.pretrain_preset,
+            zoo=None if args.no_publish else Path(args.zoo or zoo_dir()),
         )
         run_grid(grid(args.tasks, args.methods, args.seeds), recipe, grid_cfg)
     path = report(out)

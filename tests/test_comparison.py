@@ -4,10 +4,13 @@ resuming by skipping, and the report."""
 from __future__ import annotations
 
 import json
+import shutil
 
 import pytest
 from data_helpers import write_synthetic
 
+from smart_agents import SMARTPolicy
+from smart_agents import zoo as zoo_registry
 from smart_agents.catalog import PAPER_PRETRAIN_TASKS
 from smart_agents.comparison import (
     PRETRAINED,
@@ -20,8 +23,10 @@ from smart_agents.comparison import (
     report,
     run_grid,
     summarize,
+    zoo_policy_name,
 )
 from smart_agents.data import layout
+from smart_agents.resources import zoo_dir
 
 TINY = 36  # the smallest frame the CNN takes
 QUICK = {"num_workers": 0, "threads": 1}
@@ -88,6 +93,27 @@ def test_a_cell_trains_evaluates_its_last_checkpoint_and_is_skipped_when_done(tm
     capsys.readouterr()
     run_grid(runs, recipe, cfg)
     assert "done" in capsys.readouterr().out
+
+
+def test_the_seed_0_pretrained_bc_cell_becomes_the_tasks_zoo_policy(tmp_path, monkeypatch):
+    """(Only that cell: the other cells' tests publish to no zoo, ``GridConfig.zoo=None``.)"""
+    zoo = tmp_path / "zoo"
+    zoo.mkdir()
+    shutil.copytree(zoo_dir() / "smart-exploratory", zoo / "smart-exploratory")
+    entry = zoo_registry.get("smart-exploratory")
+    zoo_registry.register(
+        "smart-exploratory", zoo / "smart-exploratory", entry.description, zoo_dir=zoo
+    )
+    monkeypatch.setenv(zoo_registry.ZOO_ENV, str(zoo))
+    data = tmp_path / "data"
+    task = "cartpole-balance"
+    write_synthetic(data / "demos" / task, task, [40, 40], size=84)
+    cfg = GridConfig(data, tmp_path / "results", tmp_path / "runs", zoo=zoo)
+    recipe = Recipe(steps=2, batch_size=2, episodes=1, overrides=QUICK)
+    run_grid(grid([task], ["bc-smart-exploratory"], [0]), recipe, cfg, progress=False)
+    policy = SMARTPolicy.from_pretrained("smart-exploratory", task=task)
+    assert policy.source.endswith(zoo_policy_name(task)) and policy.task == task
+    assert "normalised score" in (zoo / zoo_policy_name(task) / "README.md").read_text()
 
 
 def _tiny_grid(tmp_path, **pretrain) -> GridConfig:
