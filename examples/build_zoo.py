@@ -53,7 +53,6 @@ from smart_agents.resources import zoo_dir
 
 STAGES = ("experts", "exploratory", "random", "demos", "replay", "single", "pretrain")
 EXPLORATORY_STEPS = 50_000  # per learner; two learners per task: 100K steps per task
-DEMO_EPISODES = 20
 PRETRAINED = {  # zoo name: (dataset kind, description)
     "smart-exploratory": (
         "exploratory",
@@ -65,7 +64,6 @@ PRETRAINED = {  # zoo name: (dataset kind, description)
         "SMART pretrained reward-free on uniform-random-action data of the five pretraining tasks",
     ),
 }
-EPISODE_STEPS = 250  # agent steps per episode at action repeat 4
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -75,7 +73,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--data", default="data", help="where the rendered datasets go")
     p.add_argument("--zoo", default=str(zoo_dir()), help="where experts and data cards go")
     p.add_argument("--exploratory-steps", type=int, default=EXPLORATORY_STEPS)
-    p.add_argument("--demo-episodes", type=int, default=DEMO_EPISODES)
+    p.add_argument("--demo-episodes", type=int, default=layout.DEMO_EPISODES)
     p.add_argument(
         "--expert-steps", type=int, default=None, help="default: per task (about 1 CPU hour)"
     )
@@ -258,10 +256,12 @@ def main(argv=None) -> None:
                 cmd = f"smart-agents collect {task} --kind random --steps {steps} --out {out}"
                 write_card(zoo, data_card("random", out, cmd, wall))
             elif stage == "demos":
-                out, steps = layout.downstream(data, "bc", task), args.demo_episodes * EPISODE_STEPS
-                config = CollectConfig(task, kind="expert", steps=steps, expert_dir=str(expert_dir))
+                out = layout.downstream(data, "bc", task)
+                config = layout.demos_config(task, args.demo_episodes, str(expert_dir))
                 wall = ensure(out, collect, config, out)
-                cmd = f"smart-agents collect {task} --kind expert --steps {steps} --out {out}"
+                cmd = (
+                    f"smart-agents collect {task} --kind expert --steps {config.steps} --out {out}"
+                )
                 write_card(zoo, data_card("expert-demos", out, cmd, wall))
             elif stage == "replay":
                 out = layout.downstream(data, "rtg", task)

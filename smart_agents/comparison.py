@@ -239,9 +239,10 @@ def _train_config(run: Run, recipe: Recipe, folder: Path):
     )
 
 
-def learn(run: Run, recipe: Recipe, grid_cfg: GridConfig) -> Path:
-    """Train one cell's policy; returns the folder of its last checkpoint."""
-    method = METHODS[run.method]
+def learn(run: Run, recipe: Recipe, grid_cfg: GridConfig, method: Method | None = None) -> Path:
+    """Train one cell's policy (``method``: default ``METHODS[run.method]``); returns the folder
+    of its last checkpoint."""
+    method = method or METHODS[run.method]
     dataset = layout.downstream(grid_cfg.data, method.family, run.task)
     work = grid_cfg.runs / run.task / run.method / f"seed{run.seed}"
     if method.learner == "sac":
@@ -278,13 +279,16 @@ def learn(run: Run, recipe: Recipe, grid_cfg: GridConfig) -> Path:
     return finetune(cfg, resume=True).last
 
 
-def run_one(run: Run, recipe: Recipe, grid_cfg: GridConfig) -> dict[str, Any]:
+def run_one(
+    run: Run, recipe: Recipe, grid_cfg: GridConfig, method: Method | None = None
+) -> dict[str, Any]:
     """Train and evaluate one grid cell; returns (and writes) its results.json payload."""
     from smart_agents.baselines.cli import load_any_policy
     from smart_agents.evaluate import evaluate, write_results_json
 
+    method = method or METHODS[run.method]
     t0 = time.perf_counter()
-    last = learn(run, recipe, grid_cfg)
+    last = learn(run, recipe, grid_cfg, method)
     train_s = time.perf_counter() - t0
     policy = load_any_policy(str(last), task=run.task)
     evaluation = evaluate(policy, run.task, n_episodes=recipe.episodes, seed=EVAL_SEED)
@@ -296,7 +300,7 @@ def run_one(run: Run, recipe: Recipe, grid_cfg: GridConfig) -> dict[str, Any]:
         method=run.method,
         seed=run.seed,
         recipe=dataclasses.asdict(recipe),
-        start=None if METHODS[run.method].learner == "sac" else METHODS[run.method].start,
+        start=None if method.learner == "sac" else method.start,
         checkpoint=str(last),
         train_wall_time_s=round(train_s, 1),
         curve=train_curve(last.parent),

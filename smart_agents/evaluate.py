@@ -76,6 +76,25 @@ class EvalResult:
         expert = get_task(self.task).expert_score
         return None if expert is None else self.mean / expert
 
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any], source: str = "result") -> EvalResult:
+        """From :meth:`to_dict`'s output; the summaries there are recomputed, not trusted."""
+        for key in ("task", "returns"):
+            if key not in d:
+                raise ValueError(f"{source}: has no {key!r} field")
+        if not d["returns"]:
+            raise ValueError(f"{source}: has no episodes")
+        return cls(
+            task=str(d["task"]),
+            returns=[float(r) for r in d["returns"]],
+            lengths=[int(n) for n in d.get("lengths", [])],
+            seed=int(d.get("seed", 0)),
+            num_envs=int(d.get("num_envs", 1)),
+            wall_time_s=float(d.get("wall_time_s", 0.0)),
+            video_path=d.get("video_path"),
+            extra=dict(d.get("extra", {})),
+        )
+
     def to_dict(self) -> dict[str, Any]:
         return {
             **asdict(self),

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import importlib.util
+import json
 from pathlib import Path
 
 import numpy as np
@@ -256,32 +257,17 @@ def test_main_job_runs_end_to_end_on_a_tiny_config(tmp_path):
     )
     job = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(job)
-    results = job.main(
-        [
-            "--checkpoint",
-            str(ckpt),
-            "--demos",
-            "1",
-            "--steps",
-            "2",
-            "--epochs",
-            "1",
-            "--batch-size",
-            "4",
-            "--eval-episodes",
-            "1",
-            "--episodes",
-            "2",
-            "--out",
-            str(tmp_path / "job"),
-        ]
-    )
-    assert set(results["results"]) == {"SMART (pretrained)", "scratch"}
+    argv = ["--task", "cartpole-balance", "--checkpoint", str(ckpt), "--demos", "1"]
+    argv += ["--steps", "2", "--batch-size", "4"]
+    argv += ["--episodes", "2", "--data", str(tmp_path / "data"), "--out", str(tmp_path / "job")]
+    results = job.main(argv + ["--results", str(tmp_path / "none")])
+    assert set(results["results"]) == {"bc-smart-exploratory", "bc-scratch"}
     for r in results["results"].values():
         assert r["n_episodes"] == 2 and len(r["returns"]) == 2
     assert "relative improvement" in results["table"]
-    assert (tmp_path / "job" / "returns_per_epoch.png").stat().st_size > 0
-    assert (tmp_path / "job" / "normalized_scores.png").stat().st_size > 0
+    # They are the grid's cells: each left its results.json where the grid would.
+    cell = tmp_path / "job" / "results" / "cartpole-balance" / "bc-scratch" / "seed0"
+    assert json.loads((cell / "results.json").read_text())["recipe"]["steps"] == 2
 
 
 def test_an_expert_missing_from_the_zoo_is_a_clear_error(tmp_path):

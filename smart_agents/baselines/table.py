@@ -24,21 +24,7 @@ Source = str | os.PathLike | Mapping[str, Any]
 
 
 def _to_result(name: str, d: Mapping[str, Any], source: str) -> EvalResult:
-    for key in ("task", "returns"):
-        if key not in d:
-            raise ValueError(f"{source}: result {name!r} has no {key!r} field")
-    if not d["returns"]:
-        raise ValueError(f"{source}: result {name!r} has no episodes")
-    return EvalResult(
-        task=str(d["task"]),
-        returns=[float(r) for r in d["returns"]],
-        lengths=[int(n) for n in d.get("lengths", [])],
-        seed=int(d.get("seed", 0)),
-        num_envs=int(d.get("num_envs", 1)),
-        wall_time_s=float(d.get("wall_time_s", 0.0)),
-        video_path=d.get("video_path"),
-        extra=dict(d.get("extra", {})),
-    )
+    return EvalResult.from_dict(d, source=f"{source}: result {name!r}")
 
 
 def load_results(sources: Iterable[Source | tuple[str, Source]]) -> dict[str, EvalResult]:

@@ -22,6 +22,7 @@ from smart_agents.catalog import PAPER_PRETRAIN_TASKS, get_task
 EXPLORATORY_SEEDS = (0, 1)  # two SAC learners per pretraining task
 PRETRAINING_KINDS = ("exploratory", "random")
 DOWNSTREAM_KINDS = {"bc": "demos", "rtg": "replay"}  # finetuning method -> its data
+DEMO_EPISODES = 20  # expert episodes of BC data per task (Premier-TACO's protocol)
 
 
 def learner_replay(data: str | os.PathLike, task: str) -> Path:
@@ -41,6 +42,32 @@ def downstream(data: str | os.PathLike, method: str, task: str) -> Path:
     if method not in DOWNSTREAM_KINDS:
         raise ValueError(f"method must be one of {tuple(DOWNSTREAM_KINDS)}, got {method!r}")
     return Path(data) / DOWNSTREAM_KINDS[method] / get_task(task).name
+
+
+def demos_config(
+    task: str,
+    episodes: int = DEMO_EPISODES,
+    expert_dir: str | None = None,
+    render: dict | None = None,
+):
+    """How a task's BC data is collected: ``episodes`` rendered episodes of its zoo expert
+    (``expert_dir``: another expert folder), seeded, so every run makes the same demos;
+    ``render`` (a checkpoint's ``render`` settings) when frames must match another checkpoint."""
+    from smart_agents.data.collect import CollectConfig
+    from smart_agents.dmc import DMCStateEnv
+
+    spec = get_task(task)
+    steps = episodes * DMCStateEnv(spec.name, action_repeat=spec.action_repeat).max_episode_steps
+    frames = (
+        {}
+        if render is None
+        else {
+            "image_size": render["image_size"],
+            "camera_id": render["camera_id"],
+            "preset": render["preset"],
+        }
+    )
+    return CollectConfig(spec.name, kind="expert", steps=steps, expert_dir=expert_dir, **frames)
 
 
 def single_task(data: str | os.PathLike, task: str) -> Path:
