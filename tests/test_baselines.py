@@ -286,19 +286,28 @@ def test_dt_pretrain_then_finetune_on_a_new_domain(datasets, tmp_path):
     assert meta.tasks == ["cartpole-swingup", "walker-walk"] and model.config.action_dim == 7
     assert meta.training["kind"] == "dt-pretrain" and meta.training["steps"] == 8
 
-    # finger is a new domain: fresh action tokenizer and head, every other weight kept.
-    tuned = finetune_dt(last, datasets["finger"], train_cfg(tmp_path / "ft", steps=3))
+    # finger is a new domain: fresh action tokenizer and head, every other weight kept. With
+    # the pretrained weights' rate scaled to 0, only the fresh ones train.
+    tuned = finetune_dt(
+        last,
+        datasets["finger"],
+        train_cfg(tmp_path / "ft", steps=3),
+        body_lr_scale=0.0,
+        augment_shift=1,
+    )
     ft_model, ft_meta = load_dt_checkpoint(tuned)
     assert ft_model.config.action_dim == 2 and ft_meta.tasks == ["finger-spin"]
     assert ft_meta.training["checkpoint"] == str(last)
-    # Everything else started from the pretrained weights; one step of lr 6e-4 moves it little.
-    before = model.state_dict()["blocks.0.attn.qkv.weight"]
-    after = ft_model.state_dict()["blocks.0.attn.qkv.weight"]
-    assert (after - before).abs().max() < 0.01
-    # walker has a slice in the pretrained layout: it is kept, and so is every weight.
+    assert ft_meta.training["body_lr_scale"] == 0.0 and ft_meta.training["augment_shift"] == 1
+    key = "blocks.0.attn.qkv.weight"
+    assert torch.equal(ft_model.state_dict()[key], model.state_dict()[key])
+    assert len(losses(tmp_path / "ft")) == 3
+    # walker has a slice in the pretrained layout: it is kept, and so is every weight, which
+    # now trains at the full rate.
     seen = finetune_dt(last, datasets["walker"], train_cfg(tmp_path / "seen", steps=2))
     seen_model, seen_meta = load_dt_checkpoint(seen)
     assert seen_meta.action_layout == meta.action_layout and seen_model.config.action_dim == 7
+    assert not torch.equal(seen_model.state_dict()[key], model.state_dict()[key])
     assert ft_meta.action_layout == ActionSpaceLayout.from_tasks(["finger-spin"])
     scratch = finetune_dt(
         None,
