@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import pytest
 from data_helpers import write_synthetic
@@ -177,3 +178,44 @@ def test_decision_transformer_and_online_sac_cells_run_end_to_end(tmp_path):
     assert sorted(pretrained["tasks"]) == sorted(PAPER_PRETRAIN_TASKS)
     sac = json.loads(Run(task, "sac-cnn", 0).folder(cfg.out).joinpath(RESULTS).read_text())
     assert sac["start"] is None and sac["results"]["sac-cnn"]["n_episodes"] == 1
+
+
+def test_the_recipe_search_keeps_each_knobs_best_value_and_reuses_finished_candidates(
+    tmp_path, monkeypatch
+):
+    import importlib.util
+
+    from checkpoint_helpers import tiny_model
+
+    from smart_agents.checkpoint import save_checkpoint
+
+    zoo = tmp_path / "zoo"
+    model, meta = tiny_model(tasks=PAPER_PRETRAIN_TASKS, policy_head=None, context_len=30)
+    save_checkpoint(zoo / "smart-exploratory", model, meta, card="# tiny\n")
+    zoo_registry.register("smart-exploratory", zoo / "smart-exploratory", "tiny", zoo_dir=zoo)
+    monkeypatch.setenv(zoo_registry.ZOO_ENV, str(zoo))
+    data = tmp_path / "data"
+    write_synthetic(
+        layout.downstream(data, "bc", "walker-walk"), "walker-walk", [40] * 3, size=TINY
+    )
+    path = Path(__file__).parents[1] / "examples" / "tune_recipe.py"
+    spec = importlib.util.spec_from_file_location("tune_recipe", path)
+    job = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(job)
+    monkeypatch.setattr(job, "SEARCH", {"lr": [1e-3, 0.0]})
+    monkeypatch.setattr(job, "STARTS", ("bc-smart-exploratory",))
+    monkeypatch.setattr(
+        job, "BASE", Recipe(steps=2, batch_size=2, holdout=0.3, val_every=1, overrides=QUICK)
+    )
+    argv = ["--tasks", task, "--episodes", "1", "--data", str(data), "--out", str(tmp_path / "r")]
+    chosen = job.main(argv + ["--runs", str(tmp_path / "runs")])
+    tuning = json.loads((tmp_path / "r" / "tuning.json").read_text())
+    assert len(tuning["candidates"]) == 2
+    by_lr = {}
+    for c in tuning["candidates"]:
+        by_lr.setdefault(c["recipe"]["lr"], []).append(c["held_aside_score"])
+    best = max(by_lr, key=lambda lr: sum(by_lr[lr]))
+    assert chosen.lr == best and "Chosen" in (tmp_path / "r" / "tuning.md").read_text()
+    shutil.rmtree(tmp_path / "runs")  # finished candidates are not trained again
+    assert job.main(argv + ["--runs", str(tmp_path / "runs")]).lr == best
+    assert not (tmp_path / "runs").exists()

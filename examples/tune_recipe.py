@@ -1,0 +1,131 @@
+"""Choose the comparison's finetuning recipe without looking at its evaluation episodes.
+
+A coordinate search over the recipe's knobs, one at a time from a base recipe, each candidate
+trained from scratch and from ``smart-exploratory`` (the recipe must serve both) on the tuning
+tasks' demonstrations, with 10% of their episodes held out:
+
+- the score of a candidate is its **held-aside return**: the normalised return of its last
+  checkpoint on ``--episodes`` episodes seeded from 200000, apart from the grid's final
+  episodes (seeded from 100000) and from training's; the validation loss on the held-out
+  demonstrations is reported beside it;
+- a knob keeps the value with the best mean score over tasks and both starts, then the next
+  knob is searched from there.
+
+Every run is a grid cell (``smart_agents.comparison.learn``) under ``--out``, so a rerun skips
+what is done. Writes ``tuning.json`` (every candidate's figures) and ``tuning.md`` (the table and
+the chosen recipe) in ``--out``.
+
+    python examples/tune_recipe.py                       # walker-walk, the default search
+    python examples/tune_recipe.py --tasks walker-walk cartpole-balance --episodes 10
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from smart_agents.baselines.cli import load_any_policy
+from smart_agents.comparison import GridConfig, Recipe, Run, learn, train_curve
+from smart_agents.evaluate import evaluate
+from smart_agents.files import atomic_write_json, atomic_write_text
+
+TUNING_EVAL_SEED = 200_000  # held-aside episodes: never the grid's (100000 + i)
+BASE = Recipe(steps=1000, batch_size=32, lr=6e-4, holdout=0.1, val_every=50, episodes=10)
+SEARCH = {  # knob: values, in the order they are searched
+    "augment_shift": [0, 4],
+    "body_lr_scale": [1.0, 0.3, 0.1],
+    "lr": [3e-4, 6e-4, 1e-3],
+    "steps": [500, 1000, 2000],
+}
+STARTS = ("bc-scratch", "bc-smart-exploratory")
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--tasks", nargs="+", default=["walker-walk"])
+    p.add_argument("--episodes", type=int, default=BASE.episodes, help="held-aside episodes")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--data", default="data")
+    p.add_argument("--out", default="results/recipe")
+    p.add_argument("--runs", default="runs/recipe")
+    return p.parse_args(argv)
+
+
+def score(run: Run, recipe: Recipe, cfg: GridConfig, episodes: int) -> dict:
+    """Train one candidate cell (or reuse it) and score it on held-aside episodes."""
+    key = "-".join(f"{k}{getattr(recipe, k)}" for k in SEARCH)
+    path = cfg.out / "candidates" / run.task / run.method / f"{key}.json"
+    if path.is_file():
+        return json.loads(path.read_text())
+    t0 = time.perf_counter()
+    runs = dataclasses.replace(cfg, runs=cfg.runs / key)
+    last = learn(run, recipe, runs)
+    policy = load_any_policy(str(last), task=run.task)
+    result = evaluate(policy, run.task, n_episodes=episodes, seed=TUNING_EVAL_SEED)
+    curve = train_curve(last.parent)
+    row = {
+        "task": run.task,
+        "method": run.method,
+        "recipe": {k: getattr(recipe, k) for k in SEARCH},
+        "held_aside_score": result.normalized_score,
+        "held_aside_return": result.mean,
+        "best_val_loss": min(curve["val_loss"]) if curve.get("val_loss") else None,
+        "wall_time_s": round(time.perf_counter() - t0, 1),
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(path, row)
+    return row
+
+
+def main(argv=None) -> Recipe:
+    args = parse_args(argv)
+    cfg = GridConfig(Path(args.data), Path(args.out), Path(args.runs))
+    recipe = dataclasses.replace(BASE, episodes=args.episodes)
+    rows, lines = [], []
+    for knob, values in SEARCH.items():
+        means = {}
+        for value in values:
+            candidate = dataclasses.replace(recipe, **{knob: value})
+            found = [
+                score(Run(task, method, args.seed), candidate, cfg, args.episodes)
+                for task in args.tasks
+                for method in STARTS
+            ]
+            rows += found
+            means[value] = float(np.mean([r["held_aside_score"] for r in found]))
+            vals = [r["best_val_loss"] for r in found if r["best_val_loss"] is not None]
+            per_start = ", ".join(f"{r['method']} {r['held_aside_score']:.3f}" for r in found)
+            val = f"{np.mean(vals):.4f}" if vals else "-"
+            lines.append(f"| {knob} | {value} | {means[value]:.3f} | {per_start} | {val} |")
+            print(lines[-1], flush=True)
+        recipe = dataclasses.replace(recipe, **{knob: max(means, key=means.get)})
+    chosen = {k: getattr(recipe, k) for k in SEARCH}
+    atomic_write_json(Path(args.out) / "tuning.json", {"chosen": chosen, "candidates": rows})
+    text = "\n".join(
+        [
+            "# The finetuning recipe, chosen on held-aside episodes",
+            "",
+            f"Tasks: {', '.join(args.tasks)}; starts: {', '.join(STARTS)}; seed {args.seed}; "
+            f"{args.episodes} episodes seeded from {TUNING_EVAL_SEED}. Made by "
+            "`python examples/tune_recipe.py`.",
+            "",
+            "| knob | value | mean held-aside score | per start | mean best validation loss |",
+            "|---|---:|---:|---|---:|",
+            *lines,
+            "",
+            f"Chosen: {chosen}",
+            "",
+        ]
+    )
+    atomic_write_text(Path(args.out) / "tuning.md", text)
+    print(f"chosen: {chosen}")
+    return recipe
+
+
+if __name__ == "__main__":
+    main()
