@@ -195,9 +195,8 @@ def test_the_recipe_search_keeps_each_knobs_best_value_and_reuses_finished_candi
     zoo_registry.register("smart-exploratory", zoo / "smart-exploratory", "tiny", zoo_dir=zoo)
     monkeypatch.setenv(zoo_registry.ZOO_ENV, str(zoo))
     data = tmp_path / "data"
-    write_synthetic(
-        layout.downstream(data, "bc", "walker-walk"), "walker-walk", [40] * 3, size=TINY
-    )
+    task = "cartpole-balance"
+    write_synthetic(layout.downstream(data, "bc", task), task, [40] * 3, size=TINY)
     path = Path(__file__).parents[1] / "examples" / "tune_recipe.py"
     spec = importlib.util.spec_from_file_location("tune_recipe", path)
     job = importlib.util.module_from_spec(spec)
