@@ -325,6 +325,9 @@ class Trainer:
         self.step = 0
         self.best_return = -math.inf
         self.history: list[dict[str, float]] = []
+        # Training wall time of earlier processes of this run (a resumed run adds its own).
+        self.wall_time_before = 0.0
+        self._fit_start = time.perf_counter()
         self._stop_signal: int | None = None
 
     # -- state ---------------------------------------------------------------------------
@@ -379,6 +382,7 @@ class Trainer:
                 "optimizer": groups,
                 "train_config": self.cfg.to_dict(),
                 "world_size": self.world_size,
+                "wall_time_s": self.wall_time(),
             }
             (tmp / "state.json").write_text(json.dumps(state, indent=1))
             for rank in range(self.world_size):
@@ -426,9 +430,14 @@ class Trainer:
         self.best_val = tuple(state["best_val"]) if state.get("best_val") else None
         self._stale_validations = int(state.get("stale_validations", 0))
         self.stopped_early = bool(state.get("stopped_early", False))
+        self.wall_time_before = float(state.get("wall_time_s", 0.0))
         if (folder / "best_val.safetensors").is_file():
             self._best_val_weights = load_file(str(folder / "best_val.safetensors"))
         return True
+
+    def wall_time(self) -> float:
+        """Seconds this run has trained, over every process that resumed it."""
+        return round(self.wall_time_before + time.perf_counter() - self._fit_start, 1)
 
     def save_policy_checkpoint(self, name: str, extra: dict[str, Any] | None = None) -> Path:
         training = {
@@ -625,7 +634,7 @@ class Trainer:
             (self.out / "train_config.json").write_text(json.dumps(self.cfg.to_dict(), indent=2))
         previous = self._install_signal_handlers()
         self.model.train()
-        start_time = time.perf_counter()
+        self._fit_start = time.perf_counter()
         bar = tqdm(
             total=self.total_steps,
             initial=self.step,
@@ -680,13 +689,12 @@ class Trainer:
                 signal.signal(sig, handler)
             if self.writer is not None:
                 self.writer.close()
-        elapsed = time.perf_counter() - start_time
         finished = self.step >= self.total_steps or self.stopped_early
         if finished:
             self.save_resume()
         last = self.out / "last"
         if self.is_main:
-            extra: dict[str, Any] = {"wall_time_s": round(elapsed, 1), "finished": finished}
+            extra: dict[str, Any] = {"wall_time_s": self.wall_time(), "finished": finished}
             if self.best_val is not None:
                 extra["best_val_step"], extra["best_val_loss"] = self.best_val
                 extra["stopped_early"] = self.stopped_early

@@ -185,8 +185,8 @@ def test_killed_run_resumes_to_the_uninterrupted_losses(datasets, reference_run,
     if sig == signal.SIGTERM:
         assert proc.returncode == 130  # saved, then said so
         assert "--resume" in proc.stdout.read()
-    stopped_at = json.loads((tmp_path / "resume" / "state.json").read_text())["step"]
-    assert stopped_at < 30
+    stopped = json.loads((tmp_path / "resume" / "state.json").read_text())
+    assert stopped["step"] < 30 and stopped["wall_time_s"] > 0
     subprocess.run(
         _cli(*_common(datasets, tmp_path, extra=("--resume",))),
         check=True,
@@ -198,10 +198,12 @@ def test_killed_run_resumes_to_the_uninterrupted_losses(datasets, reference_run,
     for g, w in zip(got, want):
         for key in ("forward", "inverse", "masked_control", "loss", "lr"):
             assert g[key] == w[key], (g["step"], key)
-    a, _ = load_checkpoint(tmp_path / "last")
+    a, meta = load_checkpoint(tmp_path / "last")
     b, _ = load_checkpoint(reference_run / "last")
     for (name, x), y in zip(a.state_dict().items(), b.state_dict().values()):
         assert torch.equal(x, y), name
+    # The wall time counts both processes' training, not only the resumed one's.
+    assert meta.training["wall_time_s"] > stopped["wall_time_s"]
 
 
 def test_two_torchrun_processes_match_one_with_the_doubled_batch(tmp_path):
