@@ -170,6 +170,7 @@ def pretrain_checkpoint(name: str, args, data: Path, zoo: Path) -> Path:
     if folder.exists():
         shutil.rmtree(folder)
     shutil.copytree(last, folder)
+    add_recipe(folder / "README.md", cfg)
     add_data_cards(folder / "README.md", zoo, datasets)
     if not own_zoo(zoo):
         steps_done = json.loads((last / "config.json").read_text())["training"]["steps"]
@@ -179,6 +180,31 @@ def pretrain_checkpoint(name: str, args, data: Path, zoo: Path) -> Path:
             f"{description} ({args.preset} preset, {steps_done} steps of batch {RECIPE_BATCH})",
         )
     return folder
+
+
+def add_recipe(card: Path, cfg) -> None:
+    """Append the recipe, why its preset, and the wall time to a pretrained checkpoint's card."""
+    config = json.loads((card.parent / "config.json").read_text())
+    training, context, train = config["training"], config["model"]["context_len"], cfg.train
+    frames = training["steps"] * train.batch_size * context
+    text = f"""
+## Recipe
+
+`smart_agents.pretrain.recipe_config`, the same for `smart-exploratory` and `smart-random`:
+{training["steps"]:,} steps of batch {train.batch_size} x {context} frames
+({frames / 1e6:.1f}M window-frames), {train.epochs} curriculum epochs, the paper's mixture
+weights, {train.holdout:.0%} of each dataset's episodes held out for the validation loss below,
+bf16 autocast. Wall time **{training["wall_time_s"] / 3600:.2f} h** of training on this 2-core
+CPU.
+"""
+    if cfg.model_preset == RECIPE_PRESET:
+        text += f"""
+The `{RECIPE_PRESET}` preset, by measurement (`benchmarks/pretrain_step.py`, README,
+Training speed): its step of batch 64 took 0.98 s here, so 15M window-frames take ~2.2 hours;
+the `paper` preset's 1.42 s at batch 32 would take ~6.3 hours at batch 64, twice the budget of
+about 3 CPU hours per checkpoint.
+"""
+    atomic_write_text(card, card.read_text().rstrip("\n") + "\n" + text)
 
 
 def add_data_cards(card: Path, zoo: Path, datasets: list[str]) -> None:
