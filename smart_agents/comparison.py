@@ -471,11 +471,55 @@ def report(out: Path) -> Path | None:
                 f"- {method}: beats Scratch on {wins} of {len(rels)} tasks, mean relative "
                 f"improvement {np.mean(rels):+.1%}"
             )
+    lines += ["", "## Targets", "", *targets(rows)]
     path = out / "paper_table.md"
     atomic_write_text(path, "\n".join(lines) + "\n")
     plot_grid(rows, out / "paper_table.png")
     plot_curves(out, out / "finetuning_curves.png")
     return path
+
+
+# The paper's claim at this machine's scale (the comparison issue): method -> (tasks it must
+# beat Scratch on, of the ten; mean relative improvement it must reach, or None).
+TARGETS = {"bc-smart-exploratory": (8, 0.20), "rtg-smart-exploratory": (7, None)}
+RANDOM_TO_EXPLORATORY = 0.9  # smart-random's mean normalised score / smart-exploratory's
+
+
+def targets(rows: list[dict[str, Any]]) -> list[str]:
+    """Each target, what the results give, and whether it is met (on the tasks there so far)."""
+    lines = []
+    for method, (wins_needed, rel_needed) in TARGETS.items():
+        rels = [r["relative_improvement"] for r in rows if r["method"] == method]
+        rels = [x for x in rels if x is not None]
+        if not rels:
+            continue
+        wins, mean_rel = sum(x > 0 for x in rels), float(np.mean(rels))
+        met = wins >= wins_needed * len(rels) / len(PAPER_TASKS) and (
+            rel_needed is None or mean_rel >= rel_needed
+        )
+        need = f"at least {wins_needed} of {len(PAPER_TASKS)}" + (
+            f", mean relative improvement >= {rel_needed:+.0%}" if rel_needed is not None else ""
+        )
+        lines.append(
+            f"- {method} beats Scratch on {wins} of {len(rels)} tasks, mean {mean_rel:+.1%} "
+            f"(target: {need}): **{'met' if met else 'missed'}**"
+        )
+    means = {
+        m: {r["task"]: r["mean"] for r in rows if r["method"] == m}
+        for m in ("bc-smart-random", "bc-smart-exploratory")
+    }
+    both = sorted(set(means["bc-smart-random"]) & set(means["bc-smart-exploratory"]))
+    if both:
+        explo = np.mean([means["bc-smart-exploratory"][t] for t in both])
+        ratio = np.mean([means["bc-smart-random"][t] for t in both]) / explo if explo else np.nan
+        lines.append(
+            f"- bc-smart-random's mean normalised score is {ratio:.2f}x bc-smart-exploratory's "
+            f"on {len(both)} tasks (target: >= {RANDOM_TO_EXPLORATORY}x): "
+            f"**{'met' if ratio >= RANDOM_TO_EXPLORATORY else 'missed'}**"
+        )
+    if lines and len({r["task"] for r in rows}) < len(PAPER_TASKS):
+        lines.append("- (the grid is not complete: win counts are scaled to the tasks so far)")
+    return lines
 
 
 def plot_grid(rows: list[dict[str, Any]], path: Path) -> Path:

@@ -49,6 +49,8 @@ def test_report_gives_seed_means_and_the_improvement_over_scratch(tmp_path):
     for seed, (s, p) in enumerate([(0.4, 0.5), (0.6, 0.7), (0.5, 0.6)]):
         _fake_result(tmp_path, "walker-walk", "bc-scratch", seed, s)
         _fake_result(tmp_path, "walker-walk", "bc-smart-exploratory", seed, p)
+    for seed, score in enumerate([0.5, 0.6, 0.55]):
+        _fake_result(tmp_path, "walker-walk", "bc-smart-random", seed, score)
     _fake_result(tmp_path, "finger-spin", "bc-scratch", 0, 0.5)
     _fake_result(tmp_path, "finger-spin", "bc-smart-exploratory", 0, 0.4)
     rows = {(r["task"], r["method"]): r for r in summarize(collect_results(tmp_path))}
@@ -62,6 +64,12 @@ def test_report_gives_seed_means_and_the_improvement_over_scratch(tmp_path):
     table = report(tmp_path).read_text()
     assert "0.600 ± 0.082 (+20%)" in table and "[1]" in table
     assert "beats Scratch on 1 of 2 tasks, mean relative improvement +0.0%" in table
+    # 1 win of 2 tasks is short of 8 of 10 (scaled: 1.6 of 2), and +0% of +20%
+    assert "bc-smart-exploratory beats Scratch on 1 of 2 tasks, mean +0.0%" in table
+    assert "**missed**" in table and "not complete" in table
+    assert "bc-smart-random's mean normalised score is 0.92x bc-smart-exploratory's on 1 tasks" in (
+        table
+    )
     assert (tmp_path / "paper_table.png").stat().st_size > 0
 
 
