@@ -604,7 +604,14 @@ def add_paper_table(subparsers) -> None:
     p.add_argument("--data", default=str(GridConfig.data), help="the zoo's datasets (build_zoo)")
     p.add_argument("--runs", default=str(GridConfig.runs), help="training state, not committed")
     p.add_argument("--tasks", nargs="+", default=list(PAPER_TASKS))
-    p.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
+    p.add_argument(
+        "--methods",
+        nargs="+",
+        default=list(METHODS),
+        choices=list(METHODS),
+        metavar="METHOD",
+        help=f"of {', '.join(METHODS)} (default: all)",
+    )
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     p.add_argument("--report-only", action="store_true", help="only regenerate the report")
     p.add_argument(
@@ -622,9 +629,11 @@ def add_paper_table(subparsers) -> None:
     p.add_argument(
         "--pretrain-preset", default=None, help="the grid's own starts (default: the zoo's)"
     )
+    recipe = p.add_argument_group("the finetuning recipe, the same for every method")
     for f in dataclasses.fields(Recipe):
         if f.name != "overrides":
-            p.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default)
+            flag = "--" + f.name.replace("_", "-")
+            recipe.add_argument(flag, type=type(f.default), default=f.default, help="%(default)s")
     p.set_defaults(func=cmd_paper_table)
 
 
