@@ -10,13 +10,17 @@ after a kill, in a later session or on a fresh machine:
    are copied to ``zoo/data/sampled-replay/<task>`` to be committed: they come from an hour of
    SAC, while pixels re-render from them in minutes.
 2. ``exploratory`` (pretraining tasks): the first ``--exploratory-steps`` steps of two SAC
-   learners, seed 0 cut from the expert's own replay and seed 1 run for that long, rendered;
+   learners, seed 0 cut from the expert's own replay and seed 1 run for that long. Their
+   states (unrendered, a few MB each) are kept in ``zoo/data/exploratory/<task>-seed<k>`` to be
+   committed, as the Sampled Replay's are, then copied to ``data/`` and rendered; a fresh
+   machine renders them instead of running SAC again;
 3. ``random`` (pretraining tasks): as many steps of uniform random actions, rendered;
 4. ``demos``: ``--demo-episodes`` episodes of each task's expert, rendered (BC data);
 5. ``replay``: the committed Sampled Replay selection, rendered into ``data/replay/<task>``;
 6. ``single``: for the CT-single baseline's four tasks (``comparison.BASELINE_TASKS``), as
    much Exploratory data of the task's own as a pretraining task has: the first 100K steps of
-   its expert's learner, rendered into ``data/exploratory-single/<task>``;
+   its expert's learner (states kept in ``zoo/data/exploratory-single/<task>``), rendered into
+   ``data/exploratory-single/<task>``;
 7. ``pretrain``: ``smart-exploratory`` on the Exploratory data and ``smart-random`` on the
    Random data of the five pretraining tasks, by the same recipe
    (:func:`smart_agents.pretrain.recipe_config`: the ``small`` preset, ``--pretrain-steps``
@@ -39,6 +43,7 @@ import hashlib
 import json
 import shutil
 import time
+from functools import partial
 from pathlib import Path
 
 from smart_agents import zoo as zoo_registry
@@ -143,13 +148,23 @@ def ensure(path: Path, make, *args) -> float | None:
     return time.perf_counter() - t0
 
 
-def cut(zoo: Path, kind: str, replay: Path, out: Path, steps: int) -> None:
-    """Exploratory data cut from a learner's replay (its first ``steps`` steps), rendered."""
-    wall = ensure(
-        out, lambda: render_dataset(derive_dataset(replay, out, "exploratory", steps=steps))
-    )
-    cmd = f"smart-agents datasets derive {replay} {out} --select exploratory --steps {steps}"
-    write_card(zoo, data_card(kind, out, cmd, wall))
+def cut(replay: Path, out: Path, steps: int) -> Path:
+    """Exploratory data from a learner's replay: its first ``steps`` steps (unrendered)."""
+    return derive_dataset(replay, out, "exploratory", steps=steps)
+
+
+def states_then_pixels(zoo: Path, kind: str, states: Path, out: Path, make, command: str) -> None:
+    """A dataset whose states took SAC time: ``make(states)`` writes them, unrendered, into
+    ``states`` under ``zoo/data`` (a few MB, committed), unless they are there; they are then
+    copied to ``out`` and rendered, and the data card written."""
+    t0 = time.perf_counter()
+    meta = states / "meta.json"
+    made = not (meta.is_file() and json.loads(meta.read_text()).get("complete"))
+    if made:
+        make(states)
+    ensure(out, render_copy, states, out)
+    wall = time.perf_counter() - t0 if made else None  # None: the card keeps its wall time
+    write_card(zoo, data_card(kind, out, command, wall))
 
 
 def render_copy(source: Path, out: Path) -> None:
@@ -263,18 +278,30 @@ def main(argv=None) -> None:
                 print(f"expert {task}: {expert_dir}")
                 continue
             if stage == "exploratory":
-                seed0, seed1 = (layout.exploratory(data, task, s) for s in layout.EXPLORATORY_SEEDS)
-                cut(zoo, "exploratory-seed0", layout.learner_replay(data, task), seed0, n)
-                config = CollectConfig(
-                    task, kind="learner", select="exploratory", steps=n, seed=1, seeds=1
-                )
-                wall = ensure(seed1, collect, config, seed1)
-                cmd = (
-                    f"smart-agents collect {task} --kind learner --select exploratory "
-                    f"--steps {n} --seed 1 --seeds 1 --out {seed1}"
-                )
-                write_card(zoo, data_card("exploratory-seed1", seed1, cmd, wall))
-                out = seed1
+                replay = layout.learner_replay(data, task)
+                for seed in layout.EXPLORATORY_SEEDS:
+                    out = layout.exploratory(data, task, seed)
+                    if seed == 0:  # the expert's own learner: its first n steps
+                        make = partial(cut, replay, steps=n)
+                        cmd = f"smart-agents datasets derive {replay} {out} --select exploratory"
+                        cmd += f" --steps {n}; smart-agents datasets render {out}"
+                    else:
+                        make = partial(
+                            collect,
+                            CollectConfig(
+                                task,
+                                "learner",
+                                n,
+                                seed,
+                                seeds=1,
+                                select="exploratory",
+                                render=False,
+                            ),
+                        )
+                        cmd = f"smart-agents collect {task} --kind learner --select exploratory"
+                        cmd += f" --steps {n} --seed {seed} --seeds 1 --out {out}"
+                    states = layout.exploratory(zoo / "data", task, seed)
+                    states_then_pixels(zoo, f"exploratory-seed{seed}", states, out, make, cmd)
             elif stage == "random":
                 out, steps = layout.random(data, task), 2 * n  # as many as the two learners'
                 config = CollectConfig(task, kind="random", steps=steps)
@@ -295,8 +322,18 @@ def main(argv=None) -> None:
                 cmd = f"cp -r zoo/data/sampled-replay/{task} {out}; smart-agents datasets render {out}"
                 write_card(zoo, data_card("sampled-replay", out, cmd, wall))
             elif stage == "single":
-                out = layout.single_task(data, task)
-                cut(zoo, "exploratory-single", layout.learner_replay(data, task), out, 2 * n)
+                out, states = layout.single_task(data, task), layout.single_task(zoo / "data", task)
+                replay, steps = layout.learner_replay(data, task), 2 * n
+                cmd = f"smart-agents datasets derive {replay} {out} --select exploratory"
+                make = partial(cut, replay, steps=steps)
+                states_then_pixels(
+                    zoo,
+                    "exploratory-single",
+                    states,
+                    out,
+                    make,
+                    f"{cmd} --steps {steps}; smart-agents datasets render {out}",
+                )
             print(f"{stage} {task}: {out}")
 
 
