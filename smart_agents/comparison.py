@@ -591,6 +591,45 @@ def plot_curves(out: Path, path: Path) -> Path | None:
     return path
 
 
+CARD_SECTION = "## Downstream results (the comparison)"
+
+
+def update_model_cards(rows: list[dict[str, Any]], zoo: Path) -> list[Path]:
+    """Write (or rewrite) each pretrained zoo checkpoint's measured downstream results into its
+    model card: per task, the seed mean of every method that starts from it, beside Scratch."""
+    written = []
+    cell = {(r["task"], r["method"]): r for r in rows}
+    zoo_starts = [m.start for m in METHODS.values() if not m.scratch and m.start is not None]
+    for start in dict.fromkeys(s for s in zoo_starts if s not in GRID_STARTS):
+        card = zoo / start / "README.md"
+        methods = [n for n, m in METHODS.items() if m.start == start and not m.scratch]
+        columns = [c for m in methods for c in (SCRATCH[METHODS[m].family], m)]
+        columns = list(dict.fromkeys(c for c in columns if any(k[1] == c for k in cell)))
+        if not card.is_file() or not any(c in methods for c in columns):
+            continue
+        table = _table([r for r in rows if r["method"] in columns], columns)
+        section = [
+            CARD_SECTION,
+            "",
+            "Normalised score of the last checkpoint over 50 fresh episodes, mean ± std over seeds "
+            "(relative improvement over Scratch), from `smart-agents paper-table` "
+            "(`results/paper_table.md`):",
+            "",
+            *table,
+            "",
+        ]
+        text = card.read_text()
+        if CARD_SECTION in text:  # replace the old section, up to the next one
+            head, rest = text.split(CARD_SECTION, 1)
+            tail = rest[rest.index("\n## ") + 1 :] if "\n## " in rest else ""
+            text = head.rstrip("\n") + "\n\n" + "\n".join(section) + ("\n" + tail if tail else "")
+        else:
+            text = text.rstrip("\n") + "\n\n" + "\n".join(section)
+        atomic_write_text(card, text)
+        written.append(card)
+    return written
+
+
 # -- command line ----------------------------------------------------------------------------
 
 
@@ -639,6 +678,9 @@ def add_paper_table(subparsers) -> None:
 
 def cmd_paper_table(args) -> int:
     out = Path(args.out)
+    from smart_agents.resources import zoo_dir
+
+    zoo = None if args.no_publish else Path(args.zoo or zoo_dir())
     if not args.report_only:
         recipe = Recipe(
             **{
@@ -647,17 +689,18 @@ def cmd_paper_table(args) -> int:
                 if f.name != "overrides"
             }
         )
-        from smart_agents.resources import zoo_dir
-
         grid_cfg = GridConfig(
             Path(args.data),
             out,
             Path(args.runs),
             args.pretrain_steps,
             args.pretrain_preset,
-            zoo=None if args.no_publish else Path(args.zoo or zoo_dir()),
+            zoo=zoo,
         )
         run_grid(grid(args.tasks, args.methods, args.seeds), recipe, grid_cfg)
     path = report(out)
     print(f"report: {path}" if path else f"no results under {out} yet")
+    if path is not None and zoo is not None:
+        for card in update_model_cards(summarize(collect_results(out)), zoo):
+            print(f"model card: {card}")
     return 0

@@ -14,6 +14,7 @@ from smart_agents import SMARTPolicy
 from smart_agents import zoo as zoo_registry
 from smart_agents.catalog import PAPER_PRETRAIN_TASKS
 from smart_agents.comparison import (
+    CARD_SECTION,
     PRETRAINED,
     RESULTS,
     GridConfig,
@@ -24,6 +25,7 @@ from smart_agents.comparison import (
     report,
     run_grid,
     summarize,
+    update_model_cards,
     zoo_policy_name,
 )
 from smart_agents.data import layout
@@ -71,6 +73,16 @@ def test_report_gives_seed_means_and_the_improvement_over_scratch(tmp_path):
         table
     )
     assert (tmp_path / "paper_table.png").stat().st_size > 0
+    # The pretrained checkpoints' cards get their measured results, once however often rerun.
+    card = tmp_path / "zoo" / "smart-exploratory" / "README.md"
+    card.parent.mkdir(parents=True)
+    card.write_text("# smart-exploratory\n\n## Data\n\nsome data\n")
+    rows = summarize(collect_results(tmp_path))
+    for _ in range(2):
+        assert update_model_cards(rows, tmp_path / "zoo") == [card]
+    text = card.read_text()
+    assert text.count(CARD_SECTION) == 1 and "## Data\n\nsome data" in text
+    assert "| walker-walk | 0.500 ± 0.082 | 0.600 ± 0.082 (+20%) |" in text
 
 
 def test_the_grid_goes_seed_by_seed_and_runs_baselines_only_on_their_tasks():
