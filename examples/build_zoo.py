@@ -85,6 +85,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--pretrain-steps", type=int, default=RECIPE_STEPS)
     p.add_argument("--preset", default=RECIPE_PRESET, help="pretraining model preset")
     p.add_argument("--runs", default="runs", help="where pretraining runs keep their state")
+    p.add_argument(
+        "--states-only",
+        action="store_true",
+        help="make only what costs SAC time (the kept states), render later",
+    )
     return p.parse_args(argv)
 
 
@@ -153,15 +158,19 @@ def cut(replay: Path, out: Path, steps: int) -> Path:
     return derive_dataset(replay, out, "exploratory", steps=steps)
 
 
-def states_then_pixels(zoo: Path, kind: str, states: Path, out: Path, make, command: str) -> None:
+def states_then_pixels(
+    zoo: Path, kind: str, states: Path, out: Path, make, command: str, render: bool = True
+) -> None:
     """A dataset whose states took SAC time: ``make(states)`` writes them, unrendered, into
     ``states`` under ``zoo/data`` (a few MB, committed), unless they are there; they are then
-    copied to ``out`` and rendered, and the data card written."""
+    copied to ``out`` and rendered (unless ``render`` is False), and the data card written."""
     t0 = time.perf_counter()
     meta = states / "meta.json"
     made = not (meta.is_file() and json.loads(meta.read_text()).get("complete"))
     if made:
         make(states)
+    if not render:
+        return
     ensure(out, render_copy, states, out)
     wall = time.perf_counter() - t0 if made else None  # None: the card keeps its wall time
     write_card(zoo, data_card(kind, out, command, wall))
@@ -301,7 +310,8 @@ def main(argv=None) -> None:
                         cmd = f"smart-agents collect {task} --kind learner --select exploratory"
                         cmd += f" --steps {n} --seed {seed} --seeds 1 --out {out}"
                     states = layout.exploratory(zoo / "data", task, seed)
-                    states_then_pixels(zoo, f"exploratory-seed{seed}", states, out, make, cmd)
+                    kind = f"exploratory-seed{seed}"
+                    states_then_pixels(zoo, kind, states, out, make, cmd, not args.states_only)
             elif stage == "random":
                 out, steps = layout.random(data, task), 2 * n  # as many as the two learners'
                 config = CollectConfig(task, kind="random", steps=steps)
@@ -333,6 +343,7 @@ def main(argv=None) -> None:
                     out,
                     make,
                     f"{cmd} --steps {steps}; smart-agents datasets render {out}",
+                    not args.states_only,
                 )
             print(f"{stage} {task}: {out}")
 
