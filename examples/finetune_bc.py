@@ -31,9 +31,10 @@ from smart_agents.checkpoint import read_meta
 from smart_agents.comparison import (
     METHODS,
     GridConfig,
-    Recipe,
     Run,
+    add_recipe_flags,
     collect_results,
+    recipe_from_args,
     run_one,
 )
 from smart_agents.data import collect, layout, open_dataset
@@ -54,9 +55,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--out", default="runs/finetune_bc")
     p.add_argument("--expert-dir", default=None, help="expert policy folder (default: the zoo's)")
     p.add_argument("--results", default="results", help="the grid's results, to compare with")
-    for f in dataclasses.fields(Recipe):  # the grid's recipe, overridable for quick checks
-        if f.name != "overrides":
-            p.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default)
+    add_recipe_flags(p)  # the grid's recipe, overridable for quick checks
     return p.parse_args(argv)
 
 
@@ -76,13 +75,7 @@ def main(argv=None) -> dict:
     )
 
     # 2-3. The grid's two cells: the same recipe from the pretrained weights and from scratch.
-    recipe = Recipe(
-        **{
-            f.name: getattr(args, f.name)
-            for f in dataclasses.fields(Recipe)
-            if f.name != "overrides"
-        }
-    )
+    recipe = recipe_from_args(args)
     grid_cfg = GridConfig(Path(args.data), out / "results", out / "runs")
     results: dict[str, EvalResult] = {}
     for name in (PRETRAINED, SCRATCH):

@@ -187,6 +187,16 @@ def save_checkpoint(
     return write_checkpoint_files(Path(directory), model, meta.to_dict(), card)
 
 
+def store_weights_as(directory: str | os.PathLike, dtype: torch.dtype) -> Path:
+    """Rewrite a folder's floating-point weights in ``dtype`` (e.g. bf16, to halve a zoo
+    entry); loading converts them back to the model's dtype (``load_state_dict`` copies)."""
+    weights = Path(directory) / WEIGHTS_NAME
+    state = load_file(weights, device="cpu")
+    state = {k: v.to(dtype) if v.is_floating_point() else v for k, v in state.items()}
+    atomic_write(weights, lambda p: save_file(state, p, metadata={"format": "pt"}))
+    return weights
+
+
 def read_config_json(directory: str | os.PathLike) -> tuple[dict[str, Any], str]:
     """A checkpoint folder's ``config.json`` as a dict, and its path for messages."""
     path = Path(directory) / CONFIG_NAME

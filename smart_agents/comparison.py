@@ -44,7 +44,7 @@ import numpy as np
 
 from smart_agents.catalog import PAPER_PRETRAIN_TASKS, PAPER_TASKS, get_task
 from smart_agents.data import layout
-from smart_agents.files import atomic_write_text
+from smart_agents.files import atomic_write_text, replace_dir
 
 RESULTS = "results.json"
 PRETRAINED = "pretrained"  # under --out: the starts the grid pretrains, kept with the results
@@ -91,6 +91,7 @@ METHODS: dict[str, Method] = {
 SCRATCH = {"bc": "bc-scratch", "rtg": "rtg-scratch"}
 # The cell each task's zoo policy ``smart-exploratory-bc-<task>`` comes from.
 ZOO_POLICY = ("bc-smart-exploratory", 0)
+ZOO_POLICY_DTYPE = "bfloat16"  # its stored weights: half of float32's bytes; loading converts
 
 
 @dataclass(frozen=True)
@@ -134,6 +135,22 @@ class Recipe:
     early_stop_patience: int = 0
     episodes: int = 50
     overrides: dict[str, Any] = field(default_factory=dict)  # more TrainConfig fields
+
+
+def _recipe_fields() -> list[dataclasses.Field]:
+    return [f for f in dataclasses.fields(Recipe) if f.name != "overrides"]
+
+
+def add_recipe_flags(parser) -> None:
+    """One ``--flag`` per :class:`Recipe` field, defaulting to the grid's recipe."""
+    for f in _recipe_fields():
+        flag = "--" + f.name.replace("_", "-")
+        parser.add_argument(flag, type=type(f.default), default=f.default, help="%(default)s")
+
+
+def recipe_from_args(args) -> Recipe:
+    """The :class:`Recipe` that :func:`add_recipe_flags`' flags ask for."""
+    return Recipe(**{f.name: getattr(args, f.name) for f in _recipe_fields()})
 
 
 @dataclass
@@ -204,7 +221,7 @@ def start_checkpoint(method: Method, task: str, grid_cfg: GridConfig) -> str | N
     tmp = kept.with_name(kept.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     shutil.copytree(last, tmp)
-    tmp.rename(kept)
+    replace_dir(tmp, kept)
     return str(kept)
 
 
@@ -340,8 +357,10 @@ def zoo_policy_name(task: str) -> str:
 def publish(run: Run, payload: dict[str, Any], zoo: Path) -> Path:
     """Copy a cell's last checkpoint into ``zoo`` as ``smart-exploratory-bc-<task>`` and
     register it (base ``smart-exploratory``), its measured score in its card and description."""
+    import torch
+
     from smart_agents import zoo as registry
-    from smart_agents.files import replace_dir
+    from smart_agents.checkpoint import store_weights_as
 
     method = METHODS[run.method]
     name = zoo_policy_name(run.task)
@@ -349,6 +368,7 @@ def publish(run: Run, payload: dict[str, Any], zoo: Path) -> Path:
     tmp = zoo / f"{name}.tmp"
     shutil.rmtree(tmp, ignore_errors=True)
     shutil.copytree(payload["checkpoint"], tmp, ignore=shutil.ignore_patterns("*.png"))
+    store_weights_as(tmp, getattr(torch, ZOO_POLICY_DTYPE))
     r = payload["results"][run.method]
     score = (
         f"return {r['mean']:.1f} ± {r['std']:.1f} over {r['n_episodes']} fresh episodes, "
@@ -359,7 +379,8 @@ def publish(run: Run, payload: dict[str, Any], zoo: Path) -> Path:
         card.read_text().rstrip("\n")
         + f"\n\n## In the comparison\n\nThe seed-{run.seed} `{run.method}` cell of "
         f"`smart-agents paper-table` (`results/{run.task}/{run.method}/seed{run.seed}`): "
-        f"{score}.\n"
+        f"{score}.\n\nStored in {ZOO_POLICY_DTYPE} to keep the zoo small (loading converts to "
+        f"float32); the score above was measured with the float32 weights.\n"
     )
     replace_dir(tmp, folder)
     registry.register(
@@ -668,11 +689,7 @@ def add_paper_table(subparsers) -> None:
     p.add_argument(
         "--pretrain-preset", default=None, help="the grid's own starts (default: the zoo's)"
     )
-    recipe = p.add_argument_group("the finetuning recipe, the same for every method")
-    for f in dataclasses.fields(Recipe):
-        if f.name != "overrides":
-            flag = "--" + f.name.replace("_", "-")
-            recipe.add_argument(flag, type=type(f.default), default=f.default, help="%(default)s")
+    add_recipe_flags(p.add_argument_group("the finetuning recipe, the same for every method"))
     p.set_defaults(func=cmd_paper_table)
 
 
@@ -682,13 +699,7 @@ def cmd_paper_table(args) -> int:
 
     zoo = None if args.no_publish else Path(args.zoo or zoo_dir())
     if not args.report_only:
-        recipe = Recipe(
-            **{
-                f.name: getattr(args, f.name)
-                for f in dataclasses.fields(Recipe)
-                if f.name != "overrides"
-            }
-        )
+        recipe = recipe_from_args(args)
         grid_cfg = GridConfig(
             Path(args.data),
             out,

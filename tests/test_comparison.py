@@ -8,7 +8,9 @@ import shutil
 from pathlib import Path
 
 import pytest
+import torch
 from data_helpers import write_synthetic
+from safetensors.torch import load_file
 
 from smart_agents import SMARTPolicy
 from smart_agents import zoo as zoo_registry
@@ -135,6 +137,12 @@ def test_the_seed_0_pretrained_bc_cell_becomes_the_tasks_zoo_policy(tmp_path, mo
     policy = SMARTPolicy.from_pretrained("smart-exploratory", task=task)
     assert policy.source.endswith(zoo_policy_name(task)) and policy.task == task
     assert "normalised score" in (zoo / zoo_policy_name(task) / "README.md").read_text()
+    # Stored in bf16 (half the bytes), loaded back as float32 weights equal to the stored ones.
+    stored = load_file(zoo / zoo_policy_name(task) / "model.safetensors")
+    assert {v.dtype for v in stored.values() if v.is_floating_point()} == {torch.bfloat16}
+    loaded = policy.model.state_dict()
+    assert all(loaded[k].dtype == torch.float32 for k in stored if stored[k].is_floating_point())
+    assert all(torch.equal(loaded[k], v.to(loaded[k].dtype)) for k, v in stored.items())
 
 
 def _tiny_grid(tmp_path, **pretrain) -> GridConfig:
