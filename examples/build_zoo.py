@@ -145,12 +145,13 @@ def write_card(zoo: Path, card: dict) -> None:
 
 
 def ensure(path: Path, make, *args) -> float | None:
-    """Run ``make(*args)`` unless ``path`` is finished; its wall time, or None if it was."""
+    """Run ``make(*args)`` unless ``path`` is finished; its wall time, or None if it was
+    finished or only resumed here (the earlier processes' time is not known)."""
     if layout.is_finished(path):
         return None
-    t0 = time.perf_counter()
+    resumed, t0 = path.exists(), time.perf_counter()
     make(*args)
-    return time.perf_counter() - t0
+    return None if resumed else time.perf_counter() - t0
 
 
 def cut(replay: Path, out: Path, steps: int) -> Path:

@@ -40,7 +40,8 @@ SEARCH = {  # knob: values, in the order they are searched
     "augment_shift": [0, 4],
     "body_lr_scale": [1.0, 0.3, 0.1],
     "lr": [3e-4, 6e-4, 1e-3],
-    "steps": [500, 1000, 2000],
+    # At most ~1000: the main job runs two cells (plus 50 evaluation episodes each) in 15 min.
+    "steps": [500, 1000],
 }
 STARTS = ("bc-scratch", "bc-smart-exploratory")
 
