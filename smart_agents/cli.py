@@ -379,7 +379,9 @@ def add_expert(subparsers) -> None:
     train.add_argument(
         "--steps", type=int, default=None, help="agent steps (default: per task, about 1 CPU hour)"
     )
-    train.add_argument("--seed", type=int, default=0)
+    train.add_argument(
+        "--seed", type=int, default=None, help="learner seed (default: per task, mostly 0)"
+    )
     train.add_argument("--out", default=None, help="expert folder (one task only)")
     train.add_argument(
         "--replay-dir", default=None, help="the learner's replay (default data/learners/TASK)"

@@ -270,3 +270,6 @@ def test_train_expert_scores_cards_and_skips_when_done(tmp_path):
     stamp = (out / "expert.json").stat().st_mtime_ns
     train_expert("cartpole-balance", **kwargs)  # finished: skipped
     assert (out / "expert.json").stat().st_mtime_ns == stamp
+    # Another learner seed is another expert: not skipped, and not resumed from this replay.
+    with pytest.raises(ValueError, match="seeds"):
+        train_expert("cartpole-balance", seed=1, **kwargs)

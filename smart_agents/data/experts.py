@@ -54,6 +54,9 @@ EXPERT_STEPS = {
     "cheetah-run": 200_000,
     "hopper-hop": 200_000,
 }
+# Per task, the learner seed of its expert (default 0): pendulum-swingup's seed-0 learner only
+# learnt to hold the pole when an episode starts near upright, never the (sparse-reward) swing-up.
+EXPERT_SEEDS = {"pendulum-swingup": 1}
 
 
 @dataclass
@@ -83,6 +86,10 @@ def default_expert_dir(task: str) -> Path:
 
 def expert_steps(task: str) -> int:
     return EXPERT_STEPS.get(get_task(task).name, DEFAULT_EXPERT_STEPS)
+
+
+def expert_seed(task: str) -> int:
+    return EXPERT_SEEDS.get(get_task(task).name, 0)
 
 
 def evaluate_expert(
@@ -143,7 +150,7 @@ def train_expert(
     task: str,
     *,
     steps: int | None = None,
-    seed: int = 0,
+    seed: int | None = None,
     out: str | os.PathLike | None = None,
     replay_dir: str | os.PathLike | None = None,
     learner: LearnerConfig | None = None,
@@ -158,12 +165,17 @@ def train_expert(
 
     spec = get_task(task)
     steps = steps or expert_steps(spec.name)
+    seed = expert_seed(spec.name) if seed is None else seed
     out = Path(out) if out is not None else default_expert_dir(spec.name)
     replay_dir = Path(replay_dir) if replay_dir is not None else Path("data/learners") / spec.name
     config_path = out / EXPERT_CONFIG
     if config_path.is_file():
         existing = json.loads(config_path.read_text())
-        if "evaluation" in existing and existing.get("trained", {}).get("steps") == steps:
+        trained = existing.get("trained", {})
+        if "evaluation" in existing and (trained.get("steps"), trained.get("seed")) == (
+            steps,
+            seed,
+        ):
             if progress:
                 tqdm.write(f"expert {spec.name}: already trained ({out}); skipping")
             return out
