@@ -44,7 +44,7 @@ import numpy as np
 
 from smart_agents.catalog import PAPER_PRETRAIN_TASKS, PAPER_TASKS, get_task
 from smart_agents.data import layout
-from smart_agents.files import atomic_write_text, replace_dir
+from smart_agents.files import atomic_write_text, exclusive_lock, replace_dir
 
 RESULTS = "results.json"
 PRETRAINED = "pretrained"  # under --out: the starts the grid pretrains, kept with the results
@@ -187,8 +187,6 @@ def grid(tasks: Sequence[str], methods: Sequence[str], seeds: Sequence[int]) -> 
 def start_checkpoint(method: Method, task: str, grid_cfg: GridConfig) -> str | None:
     """Where ``method`` starts on ``task``: its zoo name, or the folder of a grid start,
     pretrained here (resumably) the first time a cell needs it."""
-    from smart_agents.pretrain import RECIPE_PRESET, RECIPE_STEPS, pretrain, recipe_config
-
     if method.start not in GRID_STARTS:
         return method.start
     start = GRID_STARTS[method.start]
@@ -196,6 +194,18 @@ def start_checkpoint(method: Method, task: str, grid_cfg: GridConfig) -> str | N
     kept = grid_cfg.out / PRETRAINED / name
     if (kept / "config.json").is_file():
         return str(kept)
+    # Another process of the grid may be pretraining it: wait for it, then use its result.
+    with exclusive_lock(grid_cfg.runs / PRETRAINED / f"{name}.lock"):
+        if (kept / "config.json").is_file():
+            return str(kept)
+        return _pretrain_start(start, name, task, kept, grid_cfg)
+
+
+def _pretrain_start(
+    start: GridStart, name: str, task: str, kept: Path, grid_cfg: GridConfig
+) -> str:
+    from smart_agents.pretrain import RECIPE_PRESET, RECIPE_STEPS, pretrain, recipe_config
+
     steps = grid_cfg.pretrain_steps or RECIPE_STEPS
     if start.single_task:
         single = layout.single_task(grid_cfg.data, task)
@@ -328,7 +338,11 @@ def run_one(
 def run_grid(
     runs: Sequence[Run], recipe: Recipe, grid_cfg: GridConfig, progress: bool = True
 ) -> None:
-    """Run every cell without a results.json, printing one line per cell."""
+    """Run every cell without a results.json, printing one line per cell.
+
+    Several processes may share one grid (``--out`` and ``--runs``): each cell is locked while
+    it runs, and the others pass over it.
+    """
     for i, run in enumerate(runs, 1):
         done = run.folder(grid_cfg.out) / RESULTS
         label = f"[{i}/{len(runs)}] {run.task} {run.method} seed {run.seed}"
@@ -337,10 +351,15 @@ def run_grid(
                 print(f"{label}: done")
             continue
         t0 = time.perf_counter()
-        payload = run_one(run, recipe, grid_cfg)
+        with exclusive_lock(run.folder(grid_cfg.runs).with_suffix(".lock"), wait=False) as mine:
+            if not mine or done.is_file():  # running, or finished meanwhile, in another process
+                if progress:
+                    print(f"{label}: {'done' if done.is_file() else 'running in another process'}")
+                continue
+            payload = run_one(run, recipe, grid_cfg)
+            if grid_cfg.zoo is not None and (run.method, run.seed) == ZOO_POLICY:
+                publish(run, payload, grid_cfg.zoo)
         r = payload["results"][run.method]
-        if grid_cfg.zoo is not None and (run.method, run.seed) == ZOO_POLICY:
-            publish(run, payload, grid_cfg.zoo)
         if progress:
             print(
                 f"{label}: return {r['mean']:.1f} ± {r['std']:.1f}, normalized "

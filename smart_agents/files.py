@@ -9,12 +9,14 @@ so a folder's owner can sweep what a killed writer left behind.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import json
 import os
 import shutil
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -54,6 +56,25 @@ def atomic_write(
     if durable:
         fsync_dir(path.parent)
     return path
+
+
+@contextlib.contextmanager
+def exclusive_lock(path: str | os.PathLike, *, wait: bool = True) -> Iterator[bool]:
+    """Hold an advisory lock on the file ``path`` (made if missing) for the ``with`` block, so
+    that processes sharing a folder take turns; yields False, holding nothing, where another
+    process holds it and ``wait`` is False. The kernel drops the lock if its holder dies."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
+        except BlockingIOError:
+            yield False
+            return
+        try:
+            yield True
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def atomic_write_text(path: str | os.PathLike, text: str, *, durable: bool = False) -> Path:

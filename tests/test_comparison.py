@@ -31,6 +31,7 @@ from smart_agents.comparison import (
     zoo_policy_name,
 )
 from smart_agents.data import layout
+from smart_agents.files import exclusive_lock
 from smart_agents.resources import zoo_dir
 
 TINY = 36  # the smallest frame the CNN takes
@@ -116,6 +117,22 @@ def test_a_cell_trains_evaluates_its_last_checkpoint_and_is_skipped_when_done(tm
     capsys.readouterr()
     run_grid(runs, recipe, cfg)
     assert "done" in capsys.readouterr().out
+
+
+def test_a_cell_another_process_is_running_is_passed_over(tmp_path, capsys):
+    data = tmp_path / "data"
+    write_synthetic(data / "demos" / "cartpole-balance", "cartpole-balance", [40, 40], size=84)
+    recipe = Recipe(steps=2, batch_size=2, episodes=1, overrides=QUICK)
+    cfg = GridConfig(data, tmp_path / "results", tmp_path / "runs")
+    runs = grid(["cartpole-balance"], ["bc-scratch"], [0])
+    lock = runs[0].folder(cfg.runs).with_suffix(".lock")
+    with exclusive_lock(lock) as held:  # (flock: a second open file conflicts, as in a process)
+        assert held
+        run_grid(runs, recipe, cfg)
+        assert "running in another process" in capsys.readouterr().out
+        assert not (runs[0].folder(cfg.out) / RESULTS).exists()
+    run_grid(runs, recipe, cfg)
+    assert (runs[0].folder(cfg.out) / RESULTS).is_file()
 
 
 def test_the_seed_0_pretrained_bc_cell_becomes_the_tasks_zoo_policy(tmp_path, monkeypatch):

@@ -4,7 +4,13 @@ import hashlib
 
 import pytest
 
-from smart_agents.files import TMP_PREFIX, atomic_write, atomic_write_json, sha256_file
+from smart_agents.files import (
+    TMP_PREFIX,
+    atomic_write,
+    atomic_write_json,
+    exclusive_lock,
+    sha256_file,
+)
 
 
 def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path):
@@ -32,3 +38,12 @@ def test_sha256_of_one_file_and_of_files_in_order(tmp_path):
     assert sha256_file(a) == hashlib.sha256(a.read_bytes()).hexdigest()
     assert sha256_file(a, b) == hashlib.sha256(a.read_bytes() + b"yz").hexdigest()
     assert sha256_file(b, a) != sha256_file(a, b)
+
+
+def test_an_exclusive_lock_is_held_once_and_released_after_the_block(tmp_path):
+    lock = tmp_path / "sub" / "cell.lock"
+    with exclusive_lock(lock) as first:
+        with exclusive_lock(lock, wait=False) as second:
+            assert first and not second
+    with exclusive_lock(lock, wait=False) as again:
+        assert again
