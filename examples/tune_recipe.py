@@ -12,7 +12,8 @@ tasks' demonstrations, with 10% of their episodes held out:
   knob is searched from there.
 
 Every run is a grid cell (``smart_agents.comparison.learn``) under ``--out``, so a rerun skips
-what is done. Writes ``tuning.json`` (every candidate's figures) and ``tuning.md`` (the table and
+what is done, and a second process with the same arguments shares the work (each candidate is
+locked while it trains; ``OMP_NUM_THREADS=1`` for each of two processes on two cores). Writes ``tuning.json`` (every candidate's figures) and ``tuning.md`` (the table and
 the chosen recipe) in ``--out``.
 
     python examples/tune_recipe.py                       # walker-walk, the default search
@@ -32,7 +33,7 @@ import numpy as np
 from smart_agents.baselines.cli import load_any_policy
 from smart_agents.comparison import GridConfig, Recipe, Run, learn, train_curve
 from smart_agents.evaluate import evaluate
-from smart_agents.files import atomic_write_json, atomic_write_text
+from smart_agents.files import atomic_write_json, atomic_write_text, exclusive_lock
 
 TUNING_EVAL_SEED = 200_000  # held-aside episodes: never the grid's (100000 + i)
 BASE = Recipe(steps=1000, batch_size=32, lr=6e-4, holdout=0.1, val_every=50, episodes=10)
@@ -57,12 +58,17 @@ def parse_args(argv=None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
+def candidate_path(run: Run, recipe: Recipe, cfg: GridConfig) -> Path:
+    key = "-".join(f"{k}{getattr(recipe, k)}" for k in SEARCH)
+    return cfg.out / "candidates" / run.task / run.method / f"{key}.json"
+
+
 def score(run: Run, recipe: Recipe, cfg: GridConfig, episodes: int) -> dict:
     """Train one candidate cell (or reuse it) and score it on held-aside episodes."""
-    key = "-".join(f"{k}{getattr(recipe, k)}" for k in SEARCH)
-    path = cfg.out / "candidates" / run.task / run.method / f"{key}.json"
+    path = candidate_path(run, recipe, cfg)
     if path.is_file():
         return json.loads(path.read_text())
+    key = path.stem
     t0 = time.perf_counter()
     runs = dataclasses.replace(cfg, runs=cfg.runs / key)
     last = learn(run, recipe, runs)
@@ -83,6 +89,26 @@ def score(run: Run, recipe: Recipe, cfg: GridConfig, episodes: int) -> dict:
     return row
 
 
+def score_all(cells: list[Run], recipe: Recipe, cfg: GridConfig, episodes: int) -> list[dict]:
+    """Score every cell; a cell another process is scoring (a second `tune_recipe.py` with
+    the same arguments shares the work) is waited for afterwards and read from its file."""
+
+    def lock(run: Run) -> Path:  # beside the training state, not the committed results
+        return cfg.runs / candidate_path(run, recipe, cfg).relative_to(cfg.out).with_suffix(".lock")
+
+    found, waiting = {}, []
+    for i, run in enumerate(cells):
+        with exclusive_lock(lock(run), wait=False) as mine:
+            if mine:
+                found[i] = score(run, recipe, cfg, episodes)
+            else:
+                waiting.append(i)
+    for i in waiting:
+        with exclusive_lock(lock(cells[i])):
+            found[i] = score(cells[i], recipe, cfg, episodes)
+    return [found[i] for i in range(len(cells))]
+
+
 def main(argv=None) -> Recipe:
     args = parse_args(argv)
     cfg = GridConfig(Path(args.data), Path(args.out), Path(args.runs))
@@ -92,11 +118,8 @@ def main(argv=None) -> Recipe:
         means = {}
         for value in values:
             candidate = dataclasses.replace(recipe, **{knob: value})
-            found = [
-                score(Run(task, method, args.seed), candidate, cfg, args.episodes)
-                for task in args.tasks
-                for method in STARTS
-            ]
+            cells = [Run(task, method, args.seed) for task in args.tasks for method in STARTS]
+            found = score_all(cells, candidate, cfg, args.episodes)
             rows += found
             means[value] = float(np.mean([r["held_aside_score"] for r in found]))
             vals = [r["best_val_loss"] for r in found if r["best_val_loss"] is not None]

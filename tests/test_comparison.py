@@ -262,4 +262,5 @@ def test_the_recipe_search_keeps_each_knobs_best_value_and_reuses_finished_candi
     assert chosen.lr == best and "Chosen" in (tmp_path / "r" / "tuning.md").read_text()
     shutil.rmtree(tmp_path / "runs")  # finished candidates are not trained again
     assert job.main(argv + ["--runs", str(tmp_path / "runs")]).lr == best
-    assert not (tmp_path / "runs").exists()
+    assert not list((tmp_path / "runs").rglob("*.safetensors"))  # nothing trained again
+    assert not list((tmp_path / "r").rglob("*.lock"))  # locks stay out of the results
