@@ -266,6 +266,24 @@ def _train_config(run: Run, recipe: Recipe, folder: Path):
     )
 
 
+def missing_input(run: Run, grid_cfg: GridConfig) -> str | None:
+    """What a cell needs that is not made yet (its data, its zoo start), with the command that
+    makes it; None when it can run."""
+    method = METHODS[run.method]
+    dataset = layout.downstream(grid_cfg.data, method.family, run.task)
+    if not layout.is_finished(dataset):
+        stage = {"bc": "demos", "rtg": "replay"}[method.family]
+        return (
+            f"{dataset} (python examples/build_zoo.py --stages experts {stage} --tasks {run.task})"
+        )
+    if method.start is not None and method.start not in GRID_STARTS:
+        from smart_agents import zoo as registry
+
+        if method.start not in registry.names():
+            return f"the zoo checkpoint {method.start} (python examples/build_zoo.py --stages pretrain)"
+    return None
+
+
 def learn(run: Run, recipe: Recipe, grid_cfg: GridConfig, method: Method | None = None) -> Path:
     """Train one cell's policy (``method``: default ``METHODS[run.method]``); returns the folder
     of its last checkpoint."""
@@ -349,6 +367,11 @@ def run_grid(
         if done.is_file():
             if progress:
                 print(f"{label}: done")
+            continue
+        missing = missing_input(run, grid_cfg)
+        if missing is not None:  # a later run of the same command picks it up
+            if progress:
+                print(f"{label}: waits for {missing}")
             continue
         t0 = time.perf_counter()
         with exclusive_lock(run.folder(grid_cfg.runs).with_suffix(".lock"), wait=False) as mine:

@@ -17,9 +17,11 @@ from smart_agents import zoo as zoo_registry
 from smart_agents.catalog import PAPER_PRETRAIN_TASKS
 from smart_agents.comparison import (
     CARD_SECTION,
+    METHODS,
     PRETRAINED,
     RESULTS,
     GridConfig,
+    Method,
     Recipe,
     Run,
     collect_results,
@@ -133,6 +135,21 @@ def test_a_cell_another_process_is_running_is_passed_over(tmp_path, capsys):
         assert not (runs[0].folder(cfg.out) / RESULTS).exists()
     run_grid(runs, recipe, cfg)
     assert (runs[0].folder(cfg.out) / RESULTS).is_file()
+
+
+def test_a_cell_whose_inputs_are_not_made_yet_waits_and_the_rest_run(tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(METHODS, "bc-smart-nowhere", Method("bc", "smart-nowhere"))
+    data = tmp_path / "data"
+    write_synthetic(data / "demos" / "cartpole-balance", "cartpole-balance", [40, 40], size=84)
+    recipe = Recipe(steps=2, batch_size=2, episodes=1, overrides=QUICK)
+    cfg = GridConfig(data, tmp_path / "results", tmp_path / "runs")
+    runs = grid(["walker-walk", "cartpole-balance"], ["bc-scratch", "bc-smart-nowhere"], [0])
+    run_grid(runs, recipe, cfg)
+    out = capsys.readouterr().out
+    assert "waits for " + str(data / "demos" / "walker-walk") in out
+    assert "waits for the zoo checkpoint smart-nowhere" in out
+    done = [p.relative_to(cfg.out).parts[:2] for p in cfg.out.rglob(RESULTS)]
+    assert done == [("cartpole-balance", "bc-scratch")]
 
 
 def test_the_seed_0_pretrained_bc_cell_becomes_the_tasks_zoo_policy(tmp_path, monkeypatch):
