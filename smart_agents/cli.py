@@ -337,7 +337,6 @@ def add_datasets(subparsers) -> None:
 
 
 def cmd_expert_train(args) -> int:
-    from smart_agents.data.behavior import LearnerConfig
     from smart_agents.data.experts import train_expert
 
     tasks = args.tasks
@@ -348,7 +347,6 @@ def cmd_expert_train(args) -> int:
             seed=args.seed,
             out=args.out if len(tasks) == 1 else None,
             replay_dir=args.replay_dir if len(tasks) == 1 else None,
-            learner=LearnerConfig(),
             progress=not args.quiet,
         )
         config = json.loads((out / "expert.json").read_text())
@@ -379,9 +377,7 @@ def add_expert(subparsers) -> None:
     train.add_argument(
         "--steps", type=int, default=None, help="agent steps (default: per task, about 1 CPU hour)"
     )
-    train.add_argument(
-        "--seed", type=int, default=None, help="learner seed (default: per task, mostly 0)"
-    )
+    train.add_argument("--seed", type=int, default=0)
     train.add_argument("--out", default=None, help="expert folder (one task only)")
     train.add_argument(
         "--replay-dir", default=None, help="the learner's replay (default data/learners/TASK)"

@@ -229,9 +229,13 @@ class LearnerConfig:
     net_arch: list[int] = field(default_factory=lambda: [256, 256])
     buffer_size: int | None = None  # None: as many as the run's steps
     torch_threads: int = 1
+    n_steps: int = 1  # n-step returns (SB3's NStepReplayBuffer): faster credit for sparse rewards
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        if d["n_steps"] == 1:  # SB3's plain 1-step target, as datasets made before it record
+            del d["n_steps"]
+        return d
 
 
 class ResumeMismatchError(RuntimeError):
@@ -321,6 +325,7 @@ def run_learner(
             gamma=config.gamma,
             train_freq=config.train_freq,
             gradient_steps=config.gradient_steps,
+            n_steps=config.n_steps,
             policy_kwargs={"net_arch": list(config.net_arch)},
             seed=seed,
             device="cpu",

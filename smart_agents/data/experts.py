@@ -54,9 +54,10 @@ EXPERT_STEPS = {
     "cheetah-run": 200_000,
     "hopper-hop": 200_000,
 }
-# Per task, the learner seed of its expert (default 0): pendulum-swingup's seed-0 learner only
-# learnt to hold the pole when an episode starts near upright, never the (sparse-reward) swing-up.
-EXPERT_SEEDS = {"pendulum-swingup": 1}
+# Per task, where SAC's defaults (LearnerConfig()) did not learn it: pendulum-swingup's reward is
+# sparse (pole upright), and with 1-step targets the learner only learnt to hold the pole when an
+# episode started near upright, never the swing-up; n-step returns carry the reward back faster.
+EXPERT_LEARNERS = {"pendulum-swingup": LearnerConfig(n_steps=3)}
 
 
 @dataclass
@@ -88,8 +89,8 @@ def expert_steps(task: str) -> int:
     return EXPERT_STEPS.get(get_task(task).name, DEFAULT_EXPERT_STEPS)
 
 
-def expert_seed(task: str) -> int:
-    return EXPERT_SEEDS.get(get_task(task).name, 0)
+def expert_learner(task: str) -> LearnerConfig:
+    return EXPERT_LEARNERS.get(get_task(task).name, LearnerConfig())
 
 
 def evaluate_expert(
@@ -121,13 +122,15 @@ def expert_card(config: dict) -> str:
         else f"{ev['return_mean']:.1f} ± {ev['return_std']:.1f} (the catalog has no expert score)"
     )
     learner = trained["learner"]
+    n = learner.get("n_steps", 1)
+    nstep = f", {n}-step returns" if n > 1 else ""
     return f"""# Expert: {spec.name}
 
 Stable-Baselines3 SAC (MlpPolicy {learner["net_arch"]}) trained on the proprioceptive state of
 `{spec.name}` with action repeat {config["action_repeat"]}, seed {trained["seed"]}, for
 {trained["steps"]:,} agent steps ({learner["gradient_steps"]} gradient step(s) every
 {learner["train_freq"]} step(s), batch {learner["batch_size"]}, {learner["learning_starts"]} steps of
-uniform actions first). Only the actor is kept (`{EXPERT_WEIGHTS}`, safetensors; architecture in
+uniform actions first{nstep}). Only the actor is kept (`{EXPERT_WEIGHTS}`, safetensors; architecture in
 `{EXPERT_CONFIG}`).
 
 - Return over {ev["episodes"]} fresh episodes (mean action): **{reached}**.
@@ -150,7 +153,7 @@ def train_expert(
     task: str,
     *,
     steps: int | None = None,
-    seed: int | None = None,
+    seed: int = 0,
     out: str | os.PathLike | None = None,
     replay_dir: str | os.PathLike | None = None,
     learner: LearnerConfig | None = None,
@@ -165,21 +168,18 @@ def train_expert(
 
     spec = get_task(task)
     steps = steps or expert_steps(spec.name)
-    seed = expert_seed(spec.name) if seed is None else seed
+    learner = learner or expert_learner(spec.name)
     out = Path(out) if out is not None else default_expert_dir(spec.name)
     replay_dir = Path(replay_dir) if replay_dir is not None else Path("data/learners") / spec.name
     config_path = out / EXPERT_CONFIG
     if config_path.is_file():
         existing = json.loads(config_path.read_text())
         trained = existing.get("trained", {})
-        if "evaluation" in existing and (trained.get("steps"), trained.get("seed")) == (
-            steps,
-            seed,
-        ):
+        same = (trained.get("steps"), trained.get("seed"), trained.get("learner"))
+        if "evaluation" in existing and same == (steps, seed, learner.to_dict()):
             if progress:
                 tqdm.write(f"expert {spec.name}: already trained ({out}); skipping")
             return out
-    learner = learner or LearnerConfig()
     collect_config = CollectConfig(
         task=spec.name,
         kind="learner",
