@@ -571,8 +571,10 @@ class Trainer:
 
     def validate(self) -> dict[str, float]:
         """The objective on fixed batches of held-out windows: eval mode (no dropout), no
-        gradient, the mask sizes of the current progress and masks from a fixed generator, so
-        successive validations differ only by the weights."""
+        gradient, the mask sizes of the curriculum's end (not of the current progress: the
+        curriculum's growing masks would make the loss rise by construction) and masks from a
+        fixed generator, so successive validations differ only by the weights (and, for the
+        forward term, by its target, the momentum encoder)."""
         if self._val_batches is None:
             n = self.cfg.val_batches * self.local_batch
             windows = [self.validation[i] for i in range(min(n, len(self.validation)))]
@@ -580,7 +582,7 @@ class Trainer:
                 collate(windows[i : i + self.local_batch])
                 for i in range(0, len(windows), self.local_batch)
             ]
-        progress = self.step / self.total_steps
+        progress = 1.0
         generator = torch.Generator().manual_seed(self.cfg.seed)
         totals: dict[str, float] = {}
         self.model.eval()

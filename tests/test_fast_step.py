@@ -9,6 +9,7 @@ only the order of floating-point operations, so in fp32 they agree with the plai
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 
@@ -182,6 +183,14 @@ def test_holdout_splits_episodes_and_pretraining_logs_a_validation_loss(tmp_path
     assert {"val_loss", "val_forward", "val_inverse", "val_masked_control"} <= set(val_log)
     assert (last / "loss_curves.png").stat().st_size > 0
     assert "## Loss curves" in (last / "README.md").read_text()
+    # Validation measures one task throughout: with frozen weights (lr 0) it stays the same
+    # while the curriculum's masks grow over the epochs (k = 2, 4, 6 here).
+    frozen = dataclasses.replace(
+        cfg.train, out_dir=str(tmp_path / "frozen"), lr=0.0, epochs=3, steps_per_epoch=4
+    )
+    pretrain(dataclasses.replace(cfg, train=frozen))
+    frozen_val = read_csv_columns(tmp_path / "frozen" / "val.csv")["val_masked_control"]
+    assert len(frozen_val) == 3 and np.allclose(frozen_val, frozen_val[0], rtol=1e-6)
 
 
 def test_random_shift_moves_whole_windows_within_the_padding():
