@@ -36,7 +36,7 @@ from smart_agents.evaluate import evaluate
 from smart_agents.files import atomic_write_json, atomic_write_text, exclusive_lock
 
 TUNING_EVAL_SEED = 200_000  # held-aside episodes: never the grid's (100000 + i)
-BASE = Recipe(steps=1000, batch_size=32, lr=6e-4, holdout=0.1, val_every=50, episodes=10)
+BASE = Recipe(steps=1000, batch_size=32, lr=6e-4, holdout=0.1, val_every=50, episodes=20)
 SEARCH = {  # knob: values, in the order they are searched
     "augment_shift": [0, 4],
     "body_lr_scale": [1.0, 0.3, 0.1],
