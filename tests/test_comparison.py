@@ -104,11 +104,17 @@ def test_the_grid_goes_seed_by_seed_and_runs_baselines_only_on_their_tasks():
         grid(["walker-walk"], ["bc-magic"], [0])
 
 
-def test_a_cell_trains_evaluates_its_last_checkpoint_and_is_skipped_when_done(tmp_path, capsys):
-    data = tmp_path / "data"
-    write_synthetic(data / "demos" / "cartpole-balance", "cartpole-balance", [40, 40], size=84)
+def _cartpole_balance_grid(tmp_path) -> tuple[Recipe, GridConfig]:
+    """A grid whose only data is cartpole-balance's demos, and a two-step recipe."""
+    write_synthetic(
+        tmp_path / "data" / "demos" / "cartpole-balance", "cartpole-balance", [40, 40], size=84
+    )
     recipe = Recipe(steps=2, batch_size=2, episodes=1, overrides=QUICK)
-    cfg = GridConfig(data, tmp_path / "results", tmp_path / "runs")
+    return recipe, GridConfig(tmp_path / "data", tmp_path / "results", tmp_path / "runs")
+
+
+def test_a_cell_trains_evaluates_its_last_checkpoint_and_is_skipped_when_done(tmp_path, capsys):
+    recipe, cfg = _cartpole_balance_grid(tmp_path)
     runs = grid(["cartpole-balance"], ["bc-scratch"], [0])
     run_grid(runs, recipe, cfg)
     payload = json.loads((runs[0].folder(cfg.out) / RESULTS).read_text())
@@ -122,10 +128,7 @@ def test_a_cell_trains_evaluates_its_last_checkpoint_and_is_skipped_when_done(tm
 
 
 def test_a_cell_another_process_is_running_is_passed_over(tmp_path, capsys):
-    data = tmp_path / "data"
-    write_synthetic(data / "demos" / "cartpole-balance", "cartpole-balance", [40, 40], size=84)
-    recipe = Recipe(steps=2, batch_size=2, episodes=1, overrides=QUICK)
-    cfg = GridConfig(data, tmp_path / "results", tmp_path / "runs")
+    recipe, cfg = _cartpole_balance_grid(tmp_path)
     runs = grid(["cartpole-balance"], ["bc-scratch"], [0])
     lock = runs[0].folder(cfg.runs).with_suffix(".lock")
     with exclusive_lock(lock) as held:  # (flock: a second open file conflicts, as in a process)
@@ -139,14 +142,11 @@ def test_a_cell_another_process_is_running_is_passed_over(tmp_path, capsys):
 
 def test_a_cell_whose_inputs_are_not_made_yet_waits_and_the_rest_run(tmp_path, capsys, monkeypatch):
     monkeypatch.setitem(METHODS, "bc-smart-nowhere", Method("bc", "smart-nowhere"))
-    data = tmp_path / "data"
-    write_synthetic(data / "demos" / "cartpole-balance", "cartpole-balance", [40, 40], size=84)
-    recipe = Recipe(steps=2, batch_size=2, episodes=1, overrides=QUICK)
-    cfg = GridConfig(data, tmp_path / "results", tmp_path / "runs")
+    recipe, cfg = _cartpole_balance_grid(tmp_path)
     runs = grid(["walker-walk", "cartpole-balance"], ["bc-scratch", "bc-smart-nowhere"], [0])
     run_grid(runs, recipe, cfg)
     out = capsys.readouterr().out
-    assert "waits for " + str(data / "demos" / "walker-walk") in out
+    assert "waits for " + str(cfg.data / "demos" / "walker-walk") in out
     assert "waits for the zoo checkpoint smart-nowhere" in out
     done = [p.relative_to(cfg.out).parts[:2] for p in cfg.out.rglob(RESULTS)]
     assert done == [("cartpole-balance", "bc-scratch")]
