@@ -190,7 +190,7 @@ def pretrain_checkpoint(name: str, args, data: Path, zoo: Path) -> Path:
         datasets, Path(args.runs) / name, steps=args.pretrain_steps, preset=args.preset
     )
     command = "python examples/build_zoo.py --stages pretrain"
-    last = pretrain(cfg, resume=True, command=command)
+    last = pretrain(cfg, resume=True, command=command, name=name)
     folder = zoo / name
     if folder.exists():
         shutil.rmtree(folder)

@@ -77,6 +77,11 @@ class CheckpointMeta:
         """How the checkpoint acts, in words (for its model card)."""
         return POLICY_KINDS[self.model.policy_head]
 
+    @property
+    def needs_finetuning(self) -> bool:
+        """Whether the checkpoint is a pretrained body that cannot act before finetuning."""
+        return self.model.policy_head is None
+
     def to_dict(self) -> dict[str, Any]:
         return {
             "format": self.FORMAT,
@@ -269,6 +274,27 @@ def load_checkpoint(
     return model, meta
 
 
+def _usage(meta: CheckpointMeta, name: str, module: str, policy_class: str, task_arg: str):
+    """The card's usage example: act with a policy, finetune a pretrained body first."""
+    if meta.needs_finetuning:
+        return [
+            "A pretrained body has no policy head: finetune it on a task, then act.",
+            "",
+            "```bash",
+            f"smart-agents finetune walker-walk data/demos/walker-walk --checkpoint {name} "
+            "--method bc --out runs/bc",
+            "```",
+        ]
+    return [
+        "```python",
+        f"from {module} import {policy_class}",
+        "",
+        f'policy = {policy_class}.from_pretrained("{name}"{task_arg})',
+        "action, _ = policy.predict(obs)  # obs: uint8 (H, W, 3) from the smart_agents env",
+        "```",
+    ]
+
+
 def model_card(
     meta: CheckpointMeta,
     name: str | None = None,
@@ -307,12 +333,7 @@ def model_card(
         "",
         "## Usage",
         "",
-        "```python",
-        f"from {module} import {policy_class}",
-        "",
-        f'policy = {policy_class}.from_pretrained("{name or "path/to/folder"}"{task_arg})',
-        "action, _ = policy.predict(obs)  # obs: uint8 (H, W, 3) from the smart_agents env",
-        "```",
+        *_usage(meta, name or "path/to/folder", module, policy_class, task_arg),
         "",
     ]
     if command:

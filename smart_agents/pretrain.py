@@ -171,8 +171,14 @@ def recipe_config(
     )
 
 
-def pretrain(cfg: PretrainConfig, resume: bool = False, command: str | None = None) -> Path:
-    """Pretrain with ``cfg.method``; returns the ``last/`` checkpoint folder."""
+def pretrain(
+    cfg: PretrainConfig,
+    resume: bool = False,
+    command: str | None = None,
+    name: str | None = None,
+) -> Path:
+    """Pretrain with ``cfg.method``; returns the ``last/`` checkpoint folder. ``name`` is what
+    ``from_pretrained`` will load it by (a zoo name), for its model card."""
     method = get_method(cfg.method)
     options = cfg.objectives
     if options is None and method.options is not None:
@@ -224,7 +230,7 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, command: str | None = No
         windows,
         train,
         meta,
-        card=lambda m: model_card(m, title=method.title, command=command),
+        card=lambda m: model_card(m, name, title=method.title, command=command),
         validation=validation,
     )
     last = trainer.fit(resume=resume)

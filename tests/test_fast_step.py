@@ -182,7 +182,10 @@ def test_holdout_splits_episodes_and_pretraining_logs_a_validation_loss(tmp_path
     assert val_log["step"].tolist() == [4.0, 8.0, 12.0]
     assert {"val_loss", "val_forward", "val_inverse", "val_masked_control"} <= set(val_log)
     assert (last / "loss_curves.png").stat().st_size > 0
-    assert "## Loss curves" in (last / "README.md").read_text()
+    card = (last / "README.md").read_text()
+    assert "## Loss curves" in card
+    # A pretrained body cannot act: its card shows how to finetune it, not predict().
+    assert "smart-agents finetune" in card and "predict(" not in card
     # Validation measures one task throughout: with frozen weights (lr 0) it stays the same
     # while the curriculum's masks grow over the epochs (k = 2, 4, 6 here).
     frozen = dataclasses.replace(

@@ -299,6 +299,10 @@ class DTCheckpointMeta(CheckpointMeta):
     def policy_kind(self) -> str:
         return "return-conditioned (Decision Transformer)"
 
+    @property
+    def needs_finetuning(self) -> bool:  # a Decision Transformer acts from pretraining on
+        return False
+
 
 # The format's own names for the shared checkpoint functions.
 save_dt_checkpoint = save_checkpoint
