@@ -359,8 +359,10 @@ def run_grid(
     """Run every cell without a results.json, printing one line per cell.
 
     Several processes may share one grid (``--out`` and ``--runs``): each cell is locked while
-    it runs, and the others pass over it.
+    it runs, and the others pass over it. A grid is one recipe: finished cells made with
+    another one stop it before anything runs (:func:`check_recipe`).
     """
+    check_recipe(runs, recipe, grid_cfg.out)
     for i, run in enumerate(runs, 1):
         done = run.folder(grid_cfg.out) / RESULTS
         label = f"[{i}/{len(runs)}] {run.task} {run.method} seed {run.seed}"
@@ -388,6 +390,24 @@ def run_grid(
                 f"{label}: return {r['mean']:.1f} ± {r['std']:.1f}, normalized "
                 f"{r['normalized_score']:.3f} ({(time.perf_counter() - t0) / 60:.1f} min)",
                 flush=True,
+            )
+
+
+def check_recipe(runs: Sequence[Run], recipe: Recipe, out: Path) -> None:
+    """Raise if a finished cell of ``runs`` under ``out`` was made with another recipe: its
+    scores would not be comparable with the new cells'."""
+    asked = json.loads(json.dumps(dataclasses.asdict(recipe)))  # as results.json stores it
+    for run in runs:
+        done = run.folder(out) / RESULTS
+        if not done.is_file():
+            continue
+        made = json.loads(done.read_text()).get("recipe", {})
+        differ = sorted(k for k in asked if made.get(k) != asked[k])
+        if differ:
+            changes = ", ".join(f"{k} {made.get(k)!r} -> {asked[k]!r}" for k in differ)
+            raise ValueError(
+                f"{done} was made with another recipe ({changes}); a grid is one recipe: "
+                "pass the recipe it was made with, or another --out"
             )
 
 

@@ -3,6 +3,7 @@ resuming by skipping, and the report."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 from pathlib import Path
@@ -125,6 +126,9 @@ def test_a_cell_trains_evaluates_its_last_checkpoint_and_is_skipped_when_done(tm
     capsys.readouterr()
     run_grid(runs, recipe, cfg)
     assert "done" in capsys.readouterr().out
+    # Another recipe over the same results would mix two recipes in one table.
+    with pytest.raises(ValueError, match=r"another recipe \(steps 2 -> 3\)"):
+        run_grid(runs, dataclasses.replace(recipe, steps=3), cfg)
 
 
 def test_a_cell_another_process_is_running_is_passed_over(tmp_path, capsys):
