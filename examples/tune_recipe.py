@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from smart_agents.baselines.cli import load_any_policy
-from smart_agents.comparison import GridConfig, Recipe, Run, learn, train_curve
+from smart_agents.comparison import METHODS, GridConfig, Recipe, Run, learn, train_curve
 from smart_agents.evaluate import evaluate
 from smart_agents.files import atomic_write_json, atomic_write_text, exclusive_lock
 
@@ -59,6 +59,8 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def candidate_path(run: Run, recipe: Recipe, cfg: GridConfig) -> Path:
+    if METHODS[run.method].scratch:  # random weights have no pretrained body to slow down
+        recipe = dataclasses.replace(recipe, body_lr_scale=1.0)
     key = "-".join(f"{k}{getattr(recipe, k)}" for k in SEARCH)
     return cfg.out / "candidates" / run.task / run.method / f"{key}.json"
 

@@ -246,9 +246,8 @@ def test_decision_transformer_and_online_sac_cells_run_end_to_end(tmp_path):
     assert sac["start"] is None and sac["results"]["sac-cnn"]["n_episodes"] == 1
 
 
-def test_the_recipe_search_keeps_each_knobs_best_value_and_reuses_finished_candidates(
-    tmp_path, monkeypatch
-):
+def _recipe_search(tmp_path, monkeypatch, search: dict, starts: tuple[str, ...]):
+    """``examples/tune_recipe.py`` on a tiny zoo and cartpole-balance demos, and its argv."""
     import importlib.util
 
     from checkpoint_helpers import tiny_model
@@ -267,12 +266,21 @@ def test_the_recipe_search_keeps_each_knobs_best_value_and_reuses_finished_candi
     spec = importlib.util.spec_from_file_location("tune_recipe", path)
     job = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(job)
-    monkeypatch.setattr(job, "SEARCH", {"lr": [1e-3, 0.0]})
-    monkeypatch.setattr(job, "STARTS", ("bc-smart-exploratory",))
+    monkeypatch.setattr(job, "SEARCH", search)
+    monkeypatch.setattr(job, "STARTS", starts)
     monkeypatch.setattr(
         job, "BASE", Recipe(steps=2, batch_size=2, holdout=0.3, val_every=1, overrides=QUICK)
     )
     argv = ["--tasks", task, "--episodes", "1", "--data", str(data), "--out", str(tmp_path / "r")]
+    return job, argv
+
+
+def test_the_recipe_search_keeps_each_knobs_best_value_and_reuses_finished_candidates(
+    tmp_path, monkeypatch
+):
+    job, argv = _recipe_search(
+        tmp_path, monkeypatch, {"lr": [1e-3, 0.0]}, ("bc-smart-exploratory",)
+    )
     chosen = job.main(argv + ["--runs", str(tmp_path / "runs")])
     tuning = json.loads((tmp_path / "r" / "tuning.json").read_text())
     assert len(tuning["candidates"]) == 2
@@ -285,3 +293,13 @@ def test_the_recipe_search_keeps_each_knobs_best_value_and_reuses_finished_candi
     assert job.main(argv + ["--runs", str(tmp_path / "runs")]).lr == best
     assert not list((tmp_path / "runs").rglob("*.safetensors"))  # nothing trained again
     assert not list((tmp_path / "r").rglob("*.lock"))  # locks stay out of the results
+
+
+def test_scratch_candidates_that_differ_only_in_the_body_learning_rate_train_once(
+    tmp_path, monkeypatch
+):
+    search = {"body_lr_scale": [1.0, 0.5]}
+    job, argv = _recipe_search(tmp_path, monkeypatch, search, ("bc-scratch",))
+    job.main(argv + ["--runs", str(tmp_path / "runs")])
+    assert len(list((tmp_path / "r" / "candidates").rglob("*.json"))) == 1
+    assert len(list((tmp_path / "runs").glob("*body_lr_scale*"))) == 1
