@@ -137,7 +137,10 @@ def main(argv=None) -> Recipe:
             "# The finetuning recipe, chosen on held-aside episodes",
             "",
             f"Tasks: {', '.join(args.tasks)}; starts: {', '.join(STARTS)}; seed {args.seed}; "
-            f"{args.episodes} episodes seeded from {TUNING_EVAL_SEED}. Made by "
+            f"{args.episodes} episodes seeded from {TUNING_EVAL_SEED}. Every candidate holds "
+            f"out {BASE.holdout:.0%} of the demonstrations and keeps the weights of its lowest "
+            "validation loss on them. Scratch has no pretrained body, so its candidates that "
+            "differ only in `body_lr_scale` are one run. Made by "
             "`python examples/tune_recipe.py`.",
             "",
             "| knob | value | mean held-aside score | per start | mean best validation loss |",

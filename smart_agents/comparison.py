@@ -125,13 +125,15 @@ class Recipe:
     """The finetuning recipe every method and its Scratch baseline share (``FinetuneConfig``
     and ``TrainConfig`` fields; ``steps`` in all)."""
 
-    steps: int = 2000
+    # Chosen by examples/tune_recipe.py on held-aside episodes (results/recipe/tuning.md).
+    steps: int = 1000
     batch_size: int = 32
-    lr: float = 6e-4
+    lr: float = 1e-3
     body_lr_scale: float = 1.0
-    augment_shift: int = 0
-    holdout: float = 0.0
-    val_every: int = 0
+    augment_shift: int = 4
+    # 10% of the demonstrations held out; the last checkpoint is the lowest validation loss's.
+    holdout: float = 0.1
+    val_every: int = 50
     early_stop_patience: int = 0
     episodes: int = 50
     overrides: dict[str, Any] = field(default_factory=dict)  # more TrainConfig fields
