@@ -78,7 +78,9 @@ def exclusive_lock(path: str | os.PathLike, *, wait: bool = True) -> Iterator[bo
 
 
 def atomic_write_text(path: str | os.PathLike, text: str, *, durable: bool = False) -> Path:
-    return atomic_write(path, lambda tmp: Path(tmp).write_text(text), durable=durable)
+    return atomic_write(
+        path, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"), durable=durable
+    )
 
 
 def atomic_write_json(

@@ -290,8 +290,9 @@ def _write_registry(path: Path, registry: dict[str, ZooEntry]) -> None:
         for key in ("description", "path", "repo_id", "revision", "base", "task", "sha256", "size"):
             value = getattr(e, key)
             if value is not None:
-                # JSON string escapes are valid TOML basic-string escapes.
-                lines.append(f"{key} = {value if isinstance(value, int) else json.dumps(value)}")
+                # JSON string escapes are valid TOML basic-string escapes; UTF-8 stays readable.
+                text = value if isinstance(value, int) else json.dumps(value, ensure_ascii=False)
+                lines.append(f"{key} = {text}")
     atomic_write_text(path, "\n".join(lines) + "\n")
 
 

@@ -258,3 +258,11 @@ def test_registry_base_and_task_are_checked(tmp_path):
 def test_the_package_zoo_binds_smart_exploratory_to_its_cartpole_policy():
     entry = zoo.policy_for("smart-exploratory", "cartpole-balance", resources.zoo_dir())
     assert entry is not None and entry.name == "smart-exploratory-bc-cartpole-balance"
+
+
+def test_a_registered_description_keeps_its_unicode_readable_and_round_trips(zoo_dir):
+    text = 'return 288.7 ± 37.6, "quoted"\tand → on'
+    zoo.register("tiny-bc", zoo_dir / "tiny-bc", text, zoo_dir=zoo_dir)
+    raw = (zoo_dir / "registry.toml").read_text(encoding="utf-8")
+    assert "288.7 ± 37.6" in raw and "\\u00b1" not in raw
+    assert zoo.load_registry(zoo_dir)["tiny-bc"].description == text
