@@ -192,15 +192,35 @@ def start_checkpoint(method: Method, task: str, grid_cfg: GridConfig) -> str | N
     if method.start not in GRID_STARTS:
         return method.start
     start = GRID_STARTS[method.start]
-    name = f"{method.start}-{task}" if start.single_task else method.start
+    name = _start_name(method, task)
     kept = grid_cfg.out / PRETRAINED / name
     if (kept / "config.json").is_file():
         return str(kept)
     # Another process of the grid may be pretraining it: wait for it, then use its result.
-    with exclusive_lock(grid_cfg.runs / PRETRAINED / f"{name}.lock"):
+    with exclusive_lock(_start_lock(name, grid_cfg)):
         if (kept / "config.json").is_file():
             return str(kept)
         return _pretrain_start(start, name, task, kept, grid_cfg)
+
+
+def _start_name(method: Method, task: str) -> str:
+    return f"{method.start}-{task}" if GRID_STARTS[method.start].single_task else method.start
+
+
+def _start_lock(name: str, grid_cfg: GridConfig) -> Path:
+    return grid_cfg.runs / PRETRAINED / f"{name}.lock"
+
+
+def start_in_progress(run: Run, grid_cfg: GridConfig) -> str | None:
+    """The name of the cell's grid start when another process is pretraining it, else None."""
+    method = METHODS[run.method]
+    if method.start not in GRID_STARTS:
+        return None
+    name = _start_name(method, run.task)
+    if (grid_cfg.out / PRETRAINED / name / "config.json").is_file():
+        return None
+    with exclusive_lock(_start_lock(name, grid_cfg), wait=False) as free:
+        return None if free else name
 
 
 def _pretrain_start(
@@ -357,42 +377,63 @@ def run_one(
 
 def run_grid(
     runs: Sequence[Run], recipe: Recipe, grid_cfg: GridConfig, progress: bool = True
-) -> None:
-    """Run every cell without a results.json, printing one line per cell.
+) -> list[Run]:
+    """Run every cell without a results.json, printing one line per cell; returns the cells
+    left to other processes.
 
-    Several processes may share one grid (``--out`` and ``--runs``): each cell is locked while
-    it runs, and the others pass over it. A grid is one recipe: finished cells made with
+    Several processes may share one grid (``--out`` and ``--runs``): a cell another process is
+    running, or whose start (:data:`GRID_STARTS`) another is pretraining, is passed over and
+    tried again after the pass, for as long as a pass runs something; so no process sits idle
+    while a cell is left that it can run. A grid is one recipe: finished cells made with
     another one stop it before anything runs (:func:`check_recipe`).
     """
     check_recipe(runs, recipe, grid_cfg.out)
-    for i, run in enumerate(runs, 1):
-        done = run.folder(grid_cfg.out) / RESULTS
-        label = f"[{i}/{len(runs)}] {run.task} {run.method} seed {run.seed}"
-        if done.is_file():
-            if progress:
-                print(f"{label}: done")
-            continue
-        missing = missing_input(run, grid_cfg)
-        if missing is not None:  # a later run of the same command picks it up
-            if progress:
-                print(f"{label}: waits for {missing}")
-            continue
-        t0 = time.perf_counter()
-        with exclusive_lock(run.folder(grid_cfg.runs).with_suffix(".lock"), wait=False) as mine:
-            if not mine or done.is_file():  # running, or finished meanwhile, in another process
-                if progress:
-                    print(f"{label}: {'done' if done.is_file() else 'running in another process'}")
-                continue
-            payload = run_one(run, recipe, grid_cfg)
-            if grid_cfg.zoo is not None and (run.method, run.seed) == ZOO_POLICY:
-                publish(run, payload, grid_cfg.zoo)
-        r = payload["results"][run.method]
-        if progress:
-            print(
-                f"{label}: return {r['mean']:.1f} ± {r['std']:.1f}, normalized "
-                f"{r['normalized_score']:.3f} ({(time.perf_counter() - t0) / 60:.1f} min)",
-                flush=True,
-            )
+    pending = list(enumerate(runs, 1))
+    while pending:
+        busy, ran = [], False
+        for i, run in pending:
+            label = f"[{i}/{len(runs)}] {run.task} {run.method} seed {run.seed}"
+            outcome = _run_cell(run, label, recipe, grid_cfg, progress)
+            if outcome == "busy":
+                busy.append((i, run))
+            ran = ran or outcome == "ran"
+        if not ran:
+            return [run for _, run in busy]
+        pending = busy
+    return []
+
+
+def _run_cell(run: Run, label: str, recipe: Recipe, grid_cfg: GridConfig, progress: bool) -> str:
+    """One cell of :func:`run_grid`: "done", "waits" (an input is not made), "busy" (another
+    process has it or its start) or "ran"."""
+    say = print if progress else (lambda *a, **k: None)
+    done = run.folder(grid_cfg.out) / RESULTS
+    if done.is_file():
+        say(f"{label}: done")
+        return "done"
+    missing = missing_input(run, grid_cfg)
+    if missing is not None:  # a later run of the same command picks it up
+        say(f"{label}: waits for {missing}")
+        return "waits"
+    start = start_in_progress(run, grid_cfg)
+    if start is not None:
+        say(f"{label}: its start {start} is being pretrained in another process")
+        return "busy"
+    t0 = time.perf_counter()
+    with exclusive_lock(run.folder(grid_cfg.runs).with_suffix(".lock"), wait=False) as mine:
+        if not mine or done.is_file():  # running, or finished meanwhile, in another process
+            say(f"{label}: {'done' if done.is_file() else 'running in another process'}")
+            return "done" if done.is_file() else "busy"
+        payload = run_one(run, recipe, grid_cfg)
+        if grid_cfg.zoo is not None and (run.method, run.seed) == ZOO_POLICY:
+            publish(run, payload, grid_cfg.zoo)
+    r = payload["results"][run.method]
+    say(
+        f"{label}: return {r['mean']:.1f} ± {r['std']:.1f}, normalized "
+        f"{r['normalized_score']:.3f} ({(time.perf_counter() - t0) / 60:.1f} min)",
+        flush=True,
+    )
+    return "ran"
 
 
 def check_recipe(runs: Sequence[Run], recipe: Recipe, out: Path) -> None:
@@ -772,7 +813,9 @@ def cmd_paper_table(args) -> int:
             args.pretrain_preset,
             zoo=zoo,
         )
-        run_grid(grid(args.tasks, args.methods, args.seeds), recipe, grid_cfg)
+        left = run_grid(grid(args.tasks, args.methods, args.seeds), recipe, grid_cfg)
+        if left:
+            print(f"{len(left)} cell(s) left to the other processes running this grid")
     path = report(out)
     print(f"report: {path}" if path else f"no results under {out} yet")
     if path is not None and zoo is not None:

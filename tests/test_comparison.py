@@ -144,6 +144,23 @@ def test_a_cell_another_process_is_running_is_passed_over(tmp_path, capsys):
     assert (runs[0].folder(cfg.out) / RESULTS).is_file()
 
 
+def test_a_cell_whose_start_another_process_pretrains_is_passed_over_and_retried(
+    tmp_path, capsys, monkeypatch
+):
+    monkeypatch.setitem(METHODS, "bc-acl-anywhere", Method("bc", "acl-exploratory"))
+    recipe, cfg = _cartpole_balance_grid(tmp_path)
+    runs = grid(["cartpole-balance"], ["bc-acl-anywhere", "bc-scratch"], [0])
+    with exclusive_lock(cfg.runs / "pretrained" / "acl-exploratory.lock") as held:
+        assert held
+        left = run_grid(runs, recipe, cfg)
+    out = capsys.readouterr().out
+    # Passed over, Scratch ran, then tried once more before the grid leaves it to its owner.
+    assert out.count("its start acl-exploratory is being pretrained in another process") == 2
+    assert left == [runs[0]]
+    assert (runs[1].folder(cfg.out) / RESULTS).is_file()
+    assert not (runs[0].folder(cfg.out) / RESULTS).exists()
+
+
 def test_a_cell_whose_inputs_are_not_made_yet_waits_and_the_rest_run(tmp_path, capsys, monkeypatch):
     monkeypatch.setitem(METHODS, "bc-smart-nowhere", Method("bc", "smart-nowhere"))
     recipe, cfg = _cartpole_balance_grid(tmp_path)
