@@ -89,6 +89,7 @@ METHODS: dict[str, Method] = {
     "sac-cnn": Method("bc", None, learner="sac", tasks=BASELINE_TASKS),
 }
 SCRATCH = {"bc": "bc-scratch", "rtg": "rtg-scratch"}
+GRID_SEEDS = (0, 1, 2)  # the comparison's seeds: a cell with fewer is marked [n]
 # The cell each task's zoo policy ``smart-exploratory-bc-<task>`` comes from.
 ZOO_POLICY = ("bc-smart-exploratory", 0)
 ZOO_POLICY_DTYPE = "bfloat16"  # its stored weights: half of float32's bytes; loading converts
@@ -558,8 +559,9 @@ def _table(rows: list[dict[str, Any]], methods: list[str]) -> list[str]:
                 continue
             rel = r["relative_improvement"]
             extra = f" ({rel:+.0%})" if rel is not None else ""
-            n = f" [{len(r['seeds'])}]" if len(r["seeds"]) < 3 else ""
-            cells.append(f"{r['mean']:.3f} ± {r['std']:.3f}{extra}{n}")
+            n = f" [{len(r['seeds'])}]" if len(r["seeds"]) < len(GRID_SEEDS) else ""
+            spread = f" ± {r['std']:.3f}" if len(r["seeds"]) > 1 else ""  # none from one seed
+            cells.append(f"{r['mean']:.3f}{spread}{extra}{n}")
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
     means = []
     for m in methods:
@@ -777,7 +779,7 @@ def add_paper_table(subparsers) -> None:
         metavar="METHOD",
         help=f"of {', '.join(METHODS)} (default: all)",
     )
-    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    p.add_argument("--seeds", nargs="+", type=int, default=list(GRID_SEEDS))
     p.add_argument("--report-only", action="store_true", help="only regenerate the report")
     p.add_argument(
         "--zoo",
