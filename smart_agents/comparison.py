@@ -194,7 +194,7 @@ def start_checkpoint(method: Method, task: str, grid_cfg: GridConfig) -> str | N
         return method.start
     start = GRID_STARTS[method.start]
     name = _start_name(method, task)
-    kept = grid_cfg.out / PRETRAINED / name
+    kept = _kept_start(name, grid_cfg)
     if (kept / "config.json").is_file():
         return str(kept)
     # Another process of the grid may be pretraining it: wait for it, then use its result.
@@ -208,6 +208,10 @@ def _start_name(method: Method, task: str) -> str:
     return f"{method.start}-{task}" if GRID_STARTS[method.start].single_task else method.start
 
 
+def _kept_start(name: str, grid_cfg: GridConfig) -> Path:
+    return grid_cfg.out / PRETRAINED / name
+
+
 def _start_lock(name: str, grid_cfg: GridConfig) -> Path:
     return grid_cfg.runs / PRETRAINED / f"{name}.lock"
 
@@ -218,7 +222,7 @@ def start_in_progress(run: Run, grid_cfg: GridConfig) -> str | None:
     if method.start not in GRID_STARTS:
         return None
     name = _start_name(method, run.task)
-    if (grid_cfg.out / PRETRAINED / name / "config.json").is_file():
+    if (_kept_start(name, grid_cfg) / "config.json").is_file():
         return None
     with exclusive_lock(_start_lock(name, grid_cfg), wait=False) as free:
         return None if free else name
