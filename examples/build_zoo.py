@@ -189,9 +189,13 @@ def pretrain_checkpoint(name: str, args, data: Path, zoo: Path) -> Path:
     cfg = recipe_config(
         datasets, Path(args.runs) / name, steps=args.pretrain_steps, preset=args.preset
     )
+    folder = zoo / name
+    if published(folder, cfg.train.epochs * cfg.train.steps_per_epoch):
+        # Finished and published: its card may carry notes and downstream results since, and a
+        # fresh machine has no training state to rerun it from.
+        return folder
     command = "python examples/build_zoo.py --stages pretrain"
     last = pretrain(cfg, resume=True, command=command, name=name)
-    folder = zoo / name
     if folder.exists():
         shutil.rmtree(folder)
     shutil.copytree(last, folder)
@@ -205,6 +209,15 @@ def pretrain_checkpoint(name: str, args, data: Path, zoo: Path) -> Path:
             f"{description} ({args.preset} preset, {steps_done} steps of batch {RECIPE_BATCH})",
         )
     return folder
+
+
+def published(folder: Path, steps: int) -> bool:
+    """Whether ``folder`` holds a finished pretraining of ``steps`` steps."""
+    config = folder / "config.json"
+    if not config.is_file():
+        return False
+    training = json.loads(config.read_text()).get("training", {})
+    return bool(training.get("finished")) and training.get("steps") == steps
 
 
 def add_recipe(card: Path, cfg) -> None:

@@ -9,7 +9,7 @@ what it prints is what the grid measured for this task and seed on the same mach
    collected as ``examples/build_zoo.py`` collects them (reused if ``--data`` has them);
 3. BC from the pretrained weights and from scratch (the same architecture from random
    weights), with the grid's recipe (``smart_agents.comparison.Recipe``): the same data, steps
-   and seed;
+   and seed; side by side, one process each (``--jobs``), as the grid's two processes run;
 4. each one's last checkpoint on the grid's 50 fresh evaluation episodes; the table (return,
    normalised score, relative improvement over Scratch) and ``results.json``.
 
@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import time
 from pathlib import Path
 
@@ -35,7 +36,7 @@ from smart_agents.comparison import (
     add_recipe_flags,
     collect_results,
     recipe_from_args,
-    run_one,
+    run_side_by_side,
 )
 from smart_agents.data import collect, layout, open_dataset
 from smart_agents.evaluate import EvalResult, comparison_rows, markdown_table, write_results_json
@@ -55,6 +56,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--out", default="runs/finetune_bc")
     p.add_argument("--expert-dir", default=None, help="expert policy folder (default: the zoo's)")
     p.add_argument("--results", default="results", help="the grid's results, to compare with")
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=min(2, os.cpu_count() or 1),
+        help="cells trained at once, each in its own process (default: %(default)s)",
+    )
     add_recipe_flags(p)  # the grid's recipe, overridable for quick checks
     return p.parse_args(argv)
 
@@ -77,14 +84,18 @@ def main(argv=None) -> dict:
     # 2-3. The grid's two cells: the same recipe from the pretrained weights and from scratch.
     recipe = recipe_from_args(args)
     grid_cfg = GridConfig(Path(args.data), out / "results", out / "runs")
-    results: dict[str, EvalResult] = {}
+    cells = []
     for name in (PRETRAINED, SCRATCH):
         method = METHODS[name]
         if args.checkpoint is not None:
             method = dataclasses.replace(method, start=args.checkpoint)
-        print(f"\n== {name}: BC on {spec.name} from {method.start}{' (scratch)' * method.scratch}")
-        payload = run_one(Run(spec.name, name, args.seed), recipe, grid_cfg, method)
-        results[name] = EvalResult.from_dict(payload["results"][name])
+        print(f"{name}: BC on {spec.name} from {method.start}{' (scratch)' * method.scratch}")
+        cells.append((Run(spec.name, name, args.seed), method))
+    payloads = run_side_by_side(cells, recipe, grid_cfg, args.jobs)
+    results = {
+        run.method: EvalResult.from_dict(payload["results"][run.method])
+        for (run, _), payload in zip(cells, payloads)
+    }
 
     # 4. The table, beside what the grid measured for this task (if it is here).
     table = markdown_table(comparison_rows(results, scratch=SCRATCH))

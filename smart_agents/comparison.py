@@ -47,6 +47,8 @@ from smart_agents.data import layout
 from smart_agents.files import atomic_write_text, exclusive_lock, replace_dir
 
 RESULTS = "results.json"
+LOG = "log.txt"  # a side-by-side cell's output (run_side_by_side), in its training folder
+PROGRESS_POLL_S = 2.0  # how often run_side_by_side's bars read their cells' logs
 PRETRAINED = "pretrained"  # under --out: the starts the grid pretrains, kept with the results
 # The baselines' four tasks: one pretraining task, one unseen task, both unseen domains.
 BASELINE_TASKS = ("cartpole-swingup", "walker-walk", "pendulum-swingup", "finger-spin")
@@ -380,6 +382,109 @@ def run_one(
     return json.loads((folder / RESULTS).read_text())
 
 
+def run_side_by_side(
+    cells: Sequence[tuple[Run, Method]],
+    recipe: Recipe,
+    grid_cfg: GridConfig,
+    jobs: int,
+    progress: bool = True,
+) -> list[dict[str, Any]]:
+    """:func:`run_one` for each (run, method), ``jobs`` at a time, each in a process of its own
+    with ``cpu_count // jobs`` torch threads; returns their payloads in order.
+
+    On a small CPU this is the faster way to run several cells: the BC step is convolutions and
+    copies that gain little from a second thread, while a second process doubles the work done.
+    Each process writes its output to ``log.txt`` in its cell's training folder; a progress bar
+    per cell follows the steps its trainer logs. ``jobs=1`` runs the cells here, one by one.
+    """
+    if jobs < 1:
+        raise ValueError(f"jobs must be >= 1, got {jobs}")
+    if jobs == 1 or len(cells) == 1:
+        return [run_one(run, recipe, grid_cfg, method) for run, method in cells]
+    import multiprocessing
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+
+    from tqdm.auto import tqdm
+
+    threads = max(1, (os.cpu_count() or 1) // jobs)
+    folders = [run.folder(grid_cfg.runs) for run, _ in cells]
+    # spawn: a fresh interpreter per cell, not a fork of this one's threads and torch state.
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(jobs, mp_context=context) as pool:
+        futures = [
+            pool.submit(_run_one_logged, run, recipe, grid_cfg, method, threads, folder / LOG)
+            for (run, method), folder in zip(cells, folders)
+        ]
+        bars = [
+            tqdm(
+                total=recipe.steps,
+                desc=f"{run.method} seed {run.seed}",
+                unit="step",
+                position=i,
+                disable=not progress,
+            )
+            for i, (run, _) in enumerate(cells)
+        ]
+        shown: list[tuple[int, str] | None] = [None] * len(cells)
+        while True:
+            for i, (bar, folder, future) in enumerate(zip(bars, folders, futures)):
+                step = recipe.steps if future.done() else _logged_step(folder)
+                state = "done" if future.done() else "evaluating" if step >= recipe.steps else ""
+                if shown[i] != (step, state):  # redraw only what changed
+                    bar.n, shown[i] = step, (step, state)
+                    bar.set_postfix_str(state, refresh=False)
+                    bar.refresh()
+            if all(f.done() for f in futures):
+                break
+            time.sleep(PROGRESS_POLL_S)
+        for bar in bars:
+            bar.close()
+        return [f.result() for f in futures]
+
+
+def _run_one_logged(
+    run: Run, recipe: Recipe, grid_cfg: GridConfig, method: Method, threads: int, log: Path
+) -> dict[str, Any]:
+    """:func:`run_one` in a worker process: ``threads`` torch threads, its output to ``log``."""
+    _worker_setup(threads, log, stdout=True)
+    return run_one(run, recipe, grid_cfg, method)
+
+
+def _worker_setup(threads: int, log: Path, stdout: bool) -> None:
+    """A worker process's torch threads, and its stderr (progress bars), and stdout if asked,
+    appended to ``log``: the file descriptors too, so what C++ code prints lands there."""
+    import os
+    import sys
+
+    import torch
+
+    torch.set_num_threads(threads)
+    log.parent.mkdir(parents=True, exist_ok=True)
+    f = open(log, "a", buffering=1)  # noqa: SIM115 (open for the process's life)
+    os.dup2(f.fileno(), 2)
+    sys.stderr = f
+    if stdout:
+        os.dup2(f.fileno(), 1)
+        sys.stdout = f
+    else:  # its lines reach the parent's terminal or log as they are printed
+        sys.stdout.reconfigure(line_buffering=True)
+
+
+def _logged_step(folder: Path) -> int:
+    """The last step a trainer wrote to ``folder/log.csv`` (0 before its first row)."""
+    try:
+        text = (folder / "log.csv").read_text()
+    except FileNotFoundError:
+        return 0
+    lines = text.splitlines()
+    if not text.endswith("\n"):
+        lines = lines[:-1]  # a row being written
+    if len(lines) < 2:
+        return 0
+    return int(float(lines[-1].split(",")[lines[0].split(",").index("step")]))
+
+
 def run_grid(
     runs: Sequence[Run], recipe: Recipe, grid_cfg: GridConfig, progress: bool = True
 ) -> list[Run]:
@@ -406,6 +511,40 @@ def run_grid(
             return [run for _, run in busy]
         pending = busy
     return []
+
+
+def run_grid_in_processes(
+    runs: Sequence[Run], recipe: Recipe, grid_cfg: GridConfig, jobs: int
+) -> list[Run]:
+    """:func:`run_grid` in ``jobs`` processes sharing the grid (its locks keep them apart), with
+    ``cpu_count // jobs`` torch threads each: what ``--jobs`` runs. Their lines, one per cell,
+    come here; each one's training output (progress bars) goes to ``<runs>/worker<i>.log``.
+    Returns the cells left to processes outside this call."""
+    import multiprocessing
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+
+    if jobs < 1:
+        raise ValueError(f"jobs must be >= 1, got {jobs}")
+    check_recipe(runs, recipe, grid_cfg.out)  # once, before any process starts
+    threads = max(1, (os.cpu_count() or 1) // jobs)
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(jobs, mp_context=context) as pool:
+        logs = [grid_cfg.runs / f"worker{i}.log" for i in range(jobs)]
+        lefts = pool.map(
+            _grid_worker, [runs] * jobs, [recipe] * jobs, [grid_cfg] * jobs, [threads] * jobs, logs
+        )
+        left = {run for runs_left in lefts for run in runs_left}
+    return [
+        run for run in runs if run in left and not (run.folder(grid_cfg.out) / RESULTS).is_file()
+    ]
+
+
+def _grid_worker(
+    runs: Sequence[Run], recipe: Recipe, grid_cfg: GridConfig, threads: int, log: Path
+) -> list[Run]:
+    _worker_setup(threads, log, stdout=False)
+    return run_grid(runs, recipe, grid_cfg)
 
 
 def _run_cell(run: Run, label: str, recipe: Recipe, grid_cfg: GridConfig, progress: bool) -> str:
@@ -784,6 +923,13 @@ def add_paper_table(subparsers) -> None:
         help=f"of {', '.join(METHODS)} (default: all)",
     )
     p.add_argument("--seeds", nargs="+", type=int, default=list(GRID_SEEDS))
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="processes sharing the grid, cpu_count // jobs threads each (on 2 cores, "
+        "2 train 1.4x faster than 1: benchmarks/finetune_step.py)",
+    )
     p.add_argument("--report-only", action="store_true", help="only regenerate the report")
     p.add_argument(
         "--zoo",
@@ -819,7 +965,11 @@ def cmd_paper_table(args) -> int:
             args.pretrain_preset,
             zoo=zoo,
         )
-        left = run_grid(grid(args.tasks, args.methods, args.seeds), recipe, grid_cfg)
+        runs = grid(args.tasks, args.methods, args.seeds)
+        if args.jobs > 1:
+            left = run_grid_in_processes(runs, recipe, grid_cfg, args.jobs)
+        else:
+            left = run_grid(runs, recipe, grid_cfg)
         if left:
             print(f"{len(left)} cell(s) left to the other processes running this grid")
     path = report(out)

@@ -258,14 +258,22 @@ def reward_loss(head: nn.Module, hidden: Tensor, rewards: Tensor) -> Tensor:
 def random_shift(frames: Tensor, pad: int, generator: torch.Generator | None = None) -> Tensor:
     """Shift each window's frames by one random offset of up to ``pad`` pixels each way (edges
     replicated), as pixel-based RL and BC augment (DrQ). uint8 (B, L, C, H, W) in and out; one
-    offset per window keeps its frames consistent with each other and with its actions."""
+    offset per window keeps its frames consistent with each other and with its actions.
+
+    Equal to padding by replication and cropping at the offset, but done as one uint8 gather of
+    clamped row and column indices: no float copy of the padded frames, no loop over windows."""
     if pad <= 0:
         return frames
     B, L, C, H, W = frames.shape
-    padded = F.pad(frames.reshape(B, L * C, H, W).float(), (pad,) * 4, mode="replicate")
-    offsets = torch.randint(0, 2 * pad + 1, (B, 2), generator=generator).tolist()
-    out = torch.stack([padded[i, :, y : y + H, x : x + W] for i, (y, x) in enumerate(offsets)])
-    return out.to(frames.dtype).reshape(B, L, C, H, W)
+    offsets = torch.randint(0, 2 * pad + 1, (B, 2), generator=generator) - pad
+    rows = (torch.arange(H) + offsets[:, :1]).clamp_(0, H - 1)  # (B, H)
+    cols = (torch.arange(W) + offsets[:, 1:]).clamp_(0, W - 1)  # (B, W)
+    window = torch.arange(B)[:, None, None]
+    # Pixels last-but-one so that one advanced index picks (window, row, column) for every
+    # frame and channel at once: (B, H, W, L * C).
+    pixels = frames.reshape(B, L * C, H, W).permute(0, 2, 3, 1)
+    shifted = pixels[window, rows[:, :, None], cols[:, None, :]]
+    return shifted.permute(0, 3, 1, 2).reshape(B, L, C, H, W)
 
 
 def policy_loss(model: ControlTransformer, batch: dict[str, Tensor]) -> Tensor:

@@ -145,6 +145,21 @@ def test_a_cell_another_process_is_running_is_passed_over(tmp_path, capsys):
     assert (runs[0].folder(cfg.out) / RESULTS).is_file()
 
 
+def test_jobs_share_one_grid_between_processes(tmp_path, capsys):
+    from smart_agents.comparison import run_grid_in_processes
+
+    recipe, cfg = _cartpole_balance_grid(tmp_path)
+    runs = grid(["cartpole-balance"], ["bc-scratch"], [0, 1])
+    assert run_grid_in_processes(runs, recipe, cfg, jobs=2) == []
+    payloads = [json.loads((run.folder(cfg.out) / RESULTS).read_text()) for run in runs]
+    assert [p["seed"] for p in payloads] == [0, 1]
+    # Each cell ran once, in one of the two processes: their progress bars are in their logs.
+    logs = [(cfg.runs / f"worker{i}.log").read_text() for i in range(2)]
+    assert sum(log.count("train:   0%") for log in logs) == 2
+    run_grid(runs, recipe, cfg)
+    assert capsys.readouterr().out.count(": done") == 2
+
+
 def test_a_cell_whose_start_another_process_pretrains_is_passed_over_and_retried(
     tmp_path, capsys, monkeypatch
 ):
@@ -321,3 +336,17 @@ def test_scratch_candidates_that_differ_only_in_the_body_learning_rate_train_onc
     job.main(argv + ["--runs", str(tmp_path / "runs")])
     assert len(list((tmp_path / "r" / "candidates").rglob("*.json"))) == 1
     assert len(list((tmp_path / "runs").glob("*body_lr_scale*"))) == 1
+
+
+def test_side_by_side_progress_reads_the_last_logged_step(tmp_path):
+    from smart_agents.comparison import _logged_step, run_side_by_side
+
+    assert _logged_step(tmp_path) == 0  # the trainer has not started
+    (tmp_path / "log.csv").write_text("step,epoch,loss\n")
+    assert _logged_step(tmp_path) == 0
+    (tmp_path / "log.csv").write_text("step,epoch,loss\n10.0,0.1,0.5\n20.0,0.2,0.4\n")
+    assert _logged_step(tmp_path) == 20
+    (tmp_path / "log.csv").write_text("step,epoch,loss\n10.0,0.1,0.5\n2")  # a row half written
+    assert _logged_step(tmp_path) == 10
+    with pytest.raises(ValueError, match="jobs"):
+        run_side_by_side([], Recipe(), GridConfig(), jobs=0)

@@ -216,6 +216,25 @@ def test_random_shift_moves_whole_windows_within_the_padding():
         assert len(shifts) == 1
 
 
+def test_random_shift_is_replicate_padding_and_cropping():
+    """The gather is the textbook augmentation: pad each window by replicating its edges, then
+    crop at the window's offset, drawn as before (so a seed's shifts do not change)."""
+    import torch.nn.functional as F
+
+    from smart_agents.objectives import random_shift
+
+    B, L, C, H, W, pad = 5, 4, 3, 11, 9, 3
+    g = torch.Generator().manual_seed(1)
+    frames = torch.randint(0, 256, (B, L, C, H, W), dtype=torch.uint8, generator=g)
+    out = random_shift(frames, pad, torch.Generator().manual_seed(7))
+    offsets = torch.randint(0, 2 * pad + 1, (B, 2), generator=torch.Generator().manual_seed(7))
+    padded = F.pad(frames.reshape(B, L * C, H, W).float(), (pad,) * 4, mode="replicate")
+    for i, (y, x) in enumerate(offsets.tolist()):
+        expected = padded[i, :, y : y + H, x : x + W].to(torch.uint8).reshape(L, C, H, W)
+        assert torch.equal(out[i], expected)
+    assert out.shape == frames.shape and out.dtype == torch.uint8
+
+
 def test_body_lr_scale_and_early_stopping_with_best_weights(tmp_path):
     from smart_agents.evaluate import read_csv_columns
     from smart_agents.finetune import FinetuneConfig, finetune

@@ -1,6 +1,8 @@
 """Resolving checkpoints: local folders, the zoo registry (with sha256 checks), the Hub cache."""
 
+import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -266,3 +268,23 @@ def test_a_registered_description_keeps_its_unicode_readable_and_round_trips(zoo
     raw = (zoo_dir / "registry.toml").read_text(encoding="utf-8")
     assert "288.7 ± 37.6" in raw and "\\u00b1" not in raw
     assert zoo.load_registry(zoo_dir)["tiny-bc"].description == text
+
+
+def test_build_zoo_keeps_a_published_checkpoint_and_redoes_an_unfinished_one(tmp_path):
+    """Rerunning ``build_zoo.py --stages pretrain`` must not retrain (or overwrite the card of)
+    the zoo's finished checkpoint, on a machine without its training state."""
+    import importlib.util
+
+    from smart_agents.pretrain import RECIPE_STEPS
+    from smart_agents.resources import zoo_dir
+
+    path = Path(__file__).resolve().parents[1] / "examples" / "build_zoo.py"
+    spec = importlib.util.spec_from_file_location("build_zoo", path)
+    build_zoo = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(build_zoo)
+    assert build_zoo.published(zoo_dir() / "smart-exploratory", RECIPE_STEPS)
+    assert not build_zoo.published(zoo_dir() / "smart-exploratory", RECIPE_STEPS * 2)
+    config = {"training": {"steps": RECIPE_STEPS, "finished": False}}
+    (tmp_path / "config.json").write_text(json.dumps(config))
+    assert not build_zoo.published(tmp_path, RECIPE_STEPS)
+    assert not build_zoo.published(tmp_path / "absent", RECIPE_STEPS)
