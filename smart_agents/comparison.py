@@ -10,7 +10,8 @@ task::
 
 then regenerates ``results/paper_table.md`` and its figures from every ``results.json`` there.
 A killed cell leaves no ``results.json``, so the next invocation redoes it from its resume
-state (or from the start on a fresh machine). The methods (:data:`METHODS`):
+state (or from the start on a fresh machine). Processes can share a grid (``--jobs N`` starts N
+of them, each cell locked while it runs). The methods (:data:`METHODS`):
 
 - ``bc-*``: BC on the task's 20 expert episodes (``DATA/demos/<task>``) from random weights
   (Scratch), a zoo checkpoint (``smart-exploratory``, ``smart-random``) or a baseline's
