@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import functools
 import hashlib
 import json
 import os
@@ -33,6 +34,14 @@ def fsync_dir(path: str | os.PathLike) -> None:
         os.close(fd)
 
 
+@functools.lru_cache(maxsize=1)
+def _umask() -> int:
+    """The process's umask (reading it means setting it: once, then put back)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write(
     path: str | os.PathLike, write: Callable[[str], None], *, durable: bool = False
 ) -> Path:
@@ -46,6 +55,8 @@ def atomic_write(
     os.close(fd)
     try:
         write(tmp)
+        # mkstemp makes the file private (0600); give it the mode open() would have.
+        os.chmod(tmp, 0o666 & ~_umask())
         if durable:
             with open(tmp, "rb+") as f:
                 os.fsync(f.fileno())

@@ -34,7 +34,7 @@ from pathlib import Path
 
 from smart_agents import resources
 from smart_agents.catalog import TaskSpec, get_task
-from smart_agents.files import atomic_write_text, sha256_file
+from smart_agents.files import atomic_write_text, exclusive_lock, sha256_file
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -42,6 +42,7 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 REGISTRY_NAME = "registry.toml"
+REGISTRY_LOCK = ".lock"  # held while the registry is rewritten (gitignored, not packaged)
 ZOO_ENV = "SMART_AGENTS_ZOO"
 WEIGHTS_NAME = "model.safetensors"
 _SHA256 = re.compile(r"[0-9a-f]{64}")
@@ -260,11 +261,15 @@ def register(
     fields["sha256"] = sha256_file(weights)
     fields["size"] = weights.stat().st_size
     entry = _entry(root / REGISTRY_NAME, name, fields)
-    registry = load_registry(root)
-    if base is not None and base not in registry:
-        raise ZooError(f"base {base!r} is not a zoo name; zoo names: {', '.join(sorted(registry))}")
-    registry[name] = entry
-    _write_registry(root / REGISTRY_NAME, registry)
+    # Read, change and write under a lock: processes of one grid publish their policies at
+    # any time, and two unlocked writers would each drop the other's entry.
+    with exclusive_lock(root / REGISTRY_LOCK):
+        registry = load_registry(root)
+        if base is not None and base not in registry:
+            names = ", ".join(sorted(registry))
+            raise ZooError(f"base {base!r} is not a zoo name; zoo names: {names}")
+        registry[name] = entry
+        _write_registry(root / REGISTRY_NAME, registry)
     return entry
 
 

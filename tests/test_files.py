@@ -47,3 +47,12 @@ def test_an_exclusive_lock_is_held_once_and_released_after_the_block(tmp_path):
             assert first and not second
     with exclusive_lock(lock, wait=False) as again:
         assert again
+
+
+def test_an_atomic_write_gets_the_mode_a_plain_write_gets(tmp_path):
+    from smart_agents.files import atomic_write_text
+
+    (tmp_path / "plain.txt").write_text("x")
+    atomic_write_text(tmp_path / "atomic.txt", "x")
+    mode = (tmp_path / "plain.txt").stat().st_mode & 0o777
+    assert (tmp_path / "atomic.txt").stat().st_mode & 0o777 == mode  # not mkstemp's 0600

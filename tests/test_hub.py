@@ -288,3 +288,23 @@ def test_build_zoo_keeps_a_published_checkpoint_and_redoes_an_unfinished_one(tmp
     (tmp_path / "config.json").write_text(json.dumps(config))
     assert not build_zoo.published(tmp_path, RECIPE_STEPS)
     assert not build_zoo.published(tmp_path / "absent", RECIPE_STEPS)
+
+
+def _register_copies(root: Path, first: int, count: int) -> None:
+    for i in range(first, first + count):
+        zoo.register(f"copy-{i}", root / "tiny-bc", f"copy {i}", zoo_dir=root)
+
+
+def test_processes_registering_at_once_keep_every_entry(zoo_dir):
+    """A grid's processes publish their policies whenever their cells finish."""
+    import multiprocessing
+
+    context = multiprocessing.get_context("spawn")
+    procs = [context.Process(target=_register_copies, args=(zoo_dir, 20 * k, 20)) for k in range(2)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join()
+        assert p.exitcode == 0
+    names = set(zoo.load_registry(zoo_dir))
+    assert {f"copy-{i}" for i in range(40)} <= names and "tiny-bc" in names
