@@ -744,11 +744,25 @@ def report(out: Path) -> Path | None:
                 f"improvement {np.mean(rels):+.1%}"
             )
     lines += ["", "## Targets", "", *targets(rows)]
+    lines += ["", "## Cells run", "", *coverage(collect_results(out))]
     path = out / "paper_table.md"
     atomic_write_text(path, "\n".join(lines) + "\n")
     plot_grid(rows, out / "paper_table.png")
     plot_curves(out, out / "finetuning_curves.png")
     return path
+
+
+def coverage(scores: dict[tuple[str, str], dict[int, float]]) -> list[str]:
+    """How much of the whole grid (every method, task and seed) has results, method by method:
+    a partial table says what it rests on."""
+    full = grid(PAPER_TASKS, list(METHODS), GRID_SEEDS)
+    lines, total = ["| method | cells with results | of |", "|---|---:|---:|"], 0
+    for method in METHODS:
+        cells = [run for run in full if run.method == method]
+        done = sum(run.seed in scores.get((run.task, method), {}) for run in cells)
+        lines.append(f"| {method} | {done} | {len(cells)} |")
+        total += done
+    return [*lines, "", f"{total} of the grid's {len(full)} cells have results."]
 
 
 # The paper's claim at this machine's scale (the comparison issue): method -> (tasks it must

@@ -79,6 +79,9 @@ def test_report_gives_seed_means_and_the_improvement_over_scratch(tmp_path):
     assert "bc-smart-random's mean normalised score is 0.92x bc-smart-exploratory's on 1 tasks" in (
         table
     )
+    # What the table rests on: 11 cells, of 30 per BC method over the ten tasks and 3 seeds.
+    assert "| bc-scratch | 4 | 30 |" in table and "| bc-smart-random | 3 | 30 |" in table
+    assert "| bc-dt | 0 | 12 |" in table and "11 of the grid's 198 cells have results" in table
     assert (tmp_path / "paper_table.png").stat().st_size > 0
     # The pretrained checkpoints' cards get their measured results, once however often rerun.
     card = tmp_path / "zoo" / "smart-exploratory" / "README.md"
