@@ -805,6 +805,12 @@ def targets(rows: list[dict[str, Any]]) -> list[str]:
         )
     if lines and len({r["task"] for r in rows}) < len(PAPER_TASKS):
         lines.append("- (the grid is not complete: win counts are scaled to the tasks so far)")
+    fewest = min((len(r["seeds"]) for r in rows), default=len(GRID_SEEDS))
+    if lines and fewest < len(GRID_SEEDS):
+        lines.append(
+            f"- (some cells have only {fewest} of the {len(GRID_SEEDS)} seeds so far: the "
+            "targets are judged on the means of all of them)"
+        )
     return lines
 
 

@@ -76,6 +76,7 @@ def test_report_gives_seed_means_and_the_improvement_over_scratch(tmp_path):
     # 1 win of 2 tasks is short of 8 of 10 (scaled: 1.6 of 2), and +0% of +20%
     assert "bc-smart-exploratory beats Scratch on 1 of 2 tasks, mean +0.0%" in table
     assert "**missed**" in table and "not complete" in table
+    assert "some cells have only 1 of the 3 seeds so far" in table  # finger-spin's
     assert "bc-smart-random's mean normalised score is 0.92x bc-smart-exploratory's on 1 tasks" in (
         table
     )
