@@ -487,7 +487,11 @@ def _logged_step(folder: Path) -> int:
 
 
 def run_grid(
-    runs: Sequence[Run], recipe: Recipe, grid_cfg: GridConfig, progress: bool = True
+    runs: Sequence[Run],
+    recipe: Recipe,
+    grid_cfg: GridConfig,
+    progress: bool = True,
+    only_ran: bool = False,
 ) -> list[Run]:
     """Run every cell without a results.json, printing one line per cell; returns the cells
     left to other processes.
@@ -504,7 +508,7 @@ def run_grid(
         busy, ran = [], False
         for i, run in pending:
             label = f"[{i}/{len(runs)}] {run.task} {run.method} seed {run.seed}"
-            outcome = _run_cell(run, label, recipe, grid_cfg, progress)
+            outcome = _run_cell(run, label, recipe, grid_cfg, progress, only_ran)
             if outcome == "busy":
                 busy.append((i, run))
             ran = ran or outcome == "ran"
@@ -532,8 +536,16 @@ def run_grid_in_processes(
     context = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(jobs, mp_context=context) as pool:
         logs = [grid_cfg.runs / f"worker{i}.log" for i in range(jobs)]
+        # The first process prints a line for every cell; the others only for the cells they
+        # run, so that no line comes twice.
         lefts = pool.map(
-            _grid_worker, [runs] * jobs, [recipe] * jobs, [grid_cfg] * jobs, [threads] * jobs, logs
+            _grid_worker,
+            [runs] * jobs,
+            [recipe] * jobs,
+            [grid_cfg] * jobs,
+            [threads] * jobs,
+            logs,
+            [i > 0 for i in range(jobs)],
         )
         left = {run for runs_left in lefts for run in runs_left}
     return [
@@ -542,16 +554,29 @@ def run_grid_in_processes(
 
 
 def _grid_worker(
-    runs: Sequence[Run], recipe: Recipe, grid_cfg: GridConfig, threads: int, log: Path
+    runs: Sequence[Run],
+    recipe: Recipe,
+    grid_cfg: GridConfig,
+    threads: int,
+    log: Path,
+    only_ran: bool,
 ) -> list[Run]:
     _worker_setup(threads, log, stdout=False)
-    return run_grid(runs, recipe, grid_cfg)
+    return run_grid(runs, recipe, grid_cfg, only_ran=only_ran)
 
 
-def _run_cell(run: Run, label: str, recipe: Recipe, grid_cfg: GridConfig, progress: bool) -> str:
+def _run_cell(
+    run: Run,
+    label: str,
+    recipe: Recipe,
+    grid_cfg: GridConfig,
+    progress: bool,
+    only_ran: bool = False,
+) -> str:
     """One cell of :func:`run_grid`: "done", "waits" (an input is not made), "busy" (another
-    process has it or its start) or "ran"."""
-    say = print if progress else (lambda *a, **k: None)
+    process has it or its start) or "ran". ``only_ran``: print only the line of a cell run."""
+    quiet = lambda *a, **k: None  # noqa: E731
+    say = quiet if only_ran or not progress else print
     done = run.folder(grid_cfg.out) / RESULTS
     if done.is_file():
         say(f"{label}: done")
@@ -573,7 +598,7 @@ def _run_cell(run: Run, label: str, recipe: Recipe, grid_cfg: GridConfig, progre
         if grid_cfg.zoo is not None and (run.method, run.seed) == ZOO_POLICY:
             publish(run, payload, grid_cfg.zoo)
     r = payload["results"][run.method]
-    say(
+    (print if progress else quiet)(
         f"{label}: return {r['mean']:.1f} ± {r['std']:.1f}, normalized "
         f"{r['normalized_score']:.3f} ({(time.perf_counter() - t0) / 60:.1f} min)",
         flush=True,

@@ -149,19 +149,23 @@ def test_a_cell_another_process_is_running_is_passed_over(tmp_path, capsys):
     assert (runs[0].folder(cfg.out) / RESULTS).is_file()
 
 
-def test_jobs_share_one_grid_between_processes(tmp_path, capsys):
+def test_jobs_share_one_grid_between_processes(tmp_path, capfd):
     from smart_agents.comparison import run_grid_in_processes
 
     recipe, cfg = _cartpole_balance_grid(tmp_path)
     runs = grid(["cartpole-balance"], ["bc-scratch"], [0, 1])
     assert run_grid_in_processes(runs, recipe, cfg, jobs=2) == []
+    lines = capfd.readouterr().out.splitlines()  # the processes' lines, one per cell run
+    for seed in (0, 1):
+        assert sum(f"bc-scratch seed {seed}: return" in line for line in lines) == 1
     payloads = [json.loads((run.folder(cfg.out) / RESULTS).read_text()) for run in runs]
     assert [p["seed"] for p in payloads] == [0, 1]
     # Each cell ran once, in one of the two processes: their progress bars are in their logs.
     logs = [(cfg.runs / f"worker{i}.log").read_text() for i in range(2)]
     assert sum(log.count("train:   0%") for log in logs) == 2
-    run_grid(runs, recipe, cfg)
-    assert capsys.readouterr().out.count(": done") == 2
+    # Run again, every cell is done: each says so once, not once per process.
+    assert run_grid_in_processes(runs, recipe, cfg, jobs=2) == []
+    assert capfd.readouterr().out.count(": done") == 2
 
 
 def test_a_cell_whose_start_another_process_pretrains_is_passed_over_and_retried(
