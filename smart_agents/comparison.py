@@ -398,21 +398,14 @@ def run_side_by_side(
     Each process writes its output to ``log.txt`` in its cell's training folder; a progress bar
     per cell follows the steps its trainer logs. ``jobs=1`` runs the cells here, one by one.
     """
-    if jobs < 1:
-        raise ValueError(f"jobs must be >= 1, got {jobs}")
+    pool, threads = _worker_pool(jobs)
     if jobs == 1 or len(cells) == 1:
+        pool.shutdown()  # never started: no work was submitted
         return [run_one(run, recipe, grid_cfg, method) for run, method in cells]
-    import multiprocessing
-    import os
-    from concurrent.futures import ProcessPoolExecutor
-
     from tqdm.auto import tqdm
 
-    threads = max(1, (os.cpu_count() or 1) // jobs)
     folders = [run.folder(grid_cfg.runs) for run, _ in cells]
-    # spawn: a fresh interpreter per cell, not a fork of this one's threads and torch state.
-    context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(jobs, mp_context=context) as pool:
+    with pool:
         futures = [
             pool.submit(_run_one_logged, run, recipe, grid_cfg, method, threads, folder / LOG)
             for (run, method), folder in zip(cells, folders)
@@ -442,6 +435,20 @@ def run_side_by_side(
         for bar in bars:
             bar.close()
         return [f.result() for f in futures]
+
+
+def _worker_pool(jobs: int):
+    """A pool of ``jobs`` worker processes (not started until used) and the torch threads each
+    gets: ``cpu_count // jobs``. Spawned: a fresh interpreter each, not a fork of this one's
+    threads and torch state."""
+    import multiprocessing
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+
+    if jobs < 1:
+        raise ValueError(f"jobs must be >= 1, got {jobs}")
+    context = multiprocessing.get_context("spawn")
+    return ProcessPoolExecutor(jobs, mp_context=context), max(1, (os.cpu_count() or 1) // jobs)
 
 
 def _run_one_logged(
@@ -525,16 +532,9 @@ def run_grid_in_processes(
     ``cpu_count // jobs`` torch threads each: what ``--jobs`` runs. Their lines, one per cell,
     come here; each one's training output (progress bars) goes to ``<runs>/worker<i>.log``.
     Returns the cells left to processes outside this call."""
-    import multiprocessing
-    import os
-    from concurrent.futures import ProcessPoolExecutor
-
-    if jobs < 1:
-        raise ValueError(f"jobs must be >= 1, got {jobs}")
+    pool, threads = _worker_pool(jobs)
     check_recipe(runs, recipe, grid_cfg.out)  # once, before any process starts
-    threads = max(1, (os.cpu_count() or 1) // jobs)
-    context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(jobs, mp_context=context) as pool:
+    with pool:
         logs = [grid_cfg.runs / f"worker{i}.log" for i in range(jobs)]
         # The first process prints a line for every cell; the others only for the cells they
         # run, so that no line comes twice.
