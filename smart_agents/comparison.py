@@ -687,15 +687,20 @@ def collect_results(out: Path) -> dict[tuple[str, str], dict[int, float]]:
 
 def summarize(scores: dict[tuple[str, str], dict[int, float]]) -> list[dict[str, Any]]:
     """One row per (task, method): seed mean and std of the normalised score, relative
-    improvement over the same family's Scratch, and the seeds it has."""
+    improvement over the same family's Scratch, and the seeds it has.
+
+    The improvement compares the two on the seeds both have, so that a grid part-way through
+    does not set one method's seeds against other seeds of Scratch."""
     rows = []
     for (task, method), by_seed in sorted(scores.items()):
         values = np.array(list(by_seed.values()))
-        scratch = scores.get((task, SCRATCH[METHODS[method].family]))
+        scratch = scores.get((task, SCRATCH[METHODS[method].family]), {})
+        paired = sorted(set(by_seed) & set(scratch))
         rel = None
-        if scratch and method not in SCRATCH.values():
-            base = float(np.mean(list(scratch.values())))
-            rel = (float(values.mean()) - base) / base if base else None
+        if paired and method not in SCRATCH.values():
+            base = float(np.mean([scratch[s] for s in paired]))
+            ours = float(np.mean([by_seed[s] for s in paired]))
+            rel = (ours - base) / base if base else None
         rows.append(
             {
                 "task": task,

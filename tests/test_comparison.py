@@ -69,6 +69,17 @@ def test_report_gives_seed_means_and_the_improvement_over_scratch(tmp_path):
         -0.2
     )
     assert rows[("walker-walk", "bc-scratch")]["relative_improvement"] is None
+    # Part-way through, a method is compared with Scratch on the seeds both have.
+    _fake_result(tmp_path, "finger-spin", "bc-scratch", 1, 0.1)
+    _fake_result(tmp_path, "cheetah-run", "bc-smart-exploratory", 0, 0.5)
+    _fake_result(tmp_path, "cheetah-run", "bc-scratch", 1, 0.1)
+    rows = {(r["task"], r["method"]): r for r in summarize(collect_results(tmp_path))}
+    assert rows[("finger-spin", "bc-smart-exploratory")]["relative_improvement"] == pytest.approx(
+        -0.2
+    )
+    assert rows[("cheetah-run", "bc-smart-exploratory")]["relative_improvement"] is None
+    shutil.rmtree(Run("finger-spin", "bc-scratch", 1).folder(tmp_path))
+    shutil.rmtree(tmp_path / "cheetah-run")
     table = report(tmp_path).read_text()
     assert "0.600 ± 0.082 (+20%)" in table
     assert "| finger-spin | 0.500 [1] | 0.400 (-20%) [1] |" in table  # no spread from one seed
