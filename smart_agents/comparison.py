@@ -774,7 +774,7 @@ def report(out: Path) -> Path | None:
                 f"improvement {np.mean(rels):+.1%}"
             )
     lines += ["", "## Targets", "", *targets(rows)]
-    lines += ["", "## Cells run", "", *coverage(collect_results(out))]
+    lines += ["", "## Cells run", "", *coverage(collect_results(out), cell_minutes(out))]
     path = out / "paper_table.md"
     atomic_write_text(path, "\n".join(lines) + "\n")
     plot_grid(rows, out / "paper_table.png")
@@ -782,15 +782,37 @@ def report(out: Path) -> Path | None:
     return path
 
 
-def coverage(scores: dict[tuple[str, str], dict[int, float]]) -> list[str]:
-    """How much of the whole grid (every method, task and seed) has results, method by method:
-    a partial table says what it rests on."""
+def cell_minutes(out: Path) -> dict[str, list[float]]:
+    """{method: minutes of each finished cell under ``out``}, training and evaluation: what
+    the cells still to run will cost on the machine that ran these."""
+    minutes: dict[str, list[float]] = {}
+    for path in sorted(out.glob(f"*/*/seed*/{RESULTS}")):
+        payload = json.loads(path.read_text())
+        train_s = payload.get("train_wall_time_s")
+        eval_s = payload["results"][payload["method"]].get("wall_time_s")
+        if train_s is not None and eval_s is not None:
+            minutes.setdefault(payload["method"], []).append((train_s + eval_s) / 60)
+    return minutes
+
+
+def coverage(
+    scores: dict[tuple[str, str], dict[int, float]], minutes: dict[str, list[float]] | None = None
+) -> list[str]:
+    """How much of the whole grid (every method, task and seed) has results, method by method,
+    and the median minutes a finished cell took: a partial table says what it rests on and
+    roughly what the rest will cost (a resumed cell counts only its last part)."""
+    minutes = minutes or {}
     full = grid(PAPER_TASKS, list(METHODS), GRID_SEEDS)
-    lines, total = ["| method | cells with results | of |", "|---|---:|---:|"], 0
+    lines = [
+        "| method | cells with results | of | minutes per cell (median) |",
+        "|---|---:|---:|---:|",
+    ]
+    total = 0
     for method in METHODS:
         cells = [run for run in full if run.method == method]
         done = sum(run.seed in scores.get((run.task, method), {}) for run in cells)
-        lines.append(f"| {method} | {done} | {len(cells)} |")
+        took = f"{np.median(minutes[method]):.1f}" if minutes.get(method) else "-"
+        lines.append(f"| {method} | {done} | {len(cells)} | {took} |")
         total += done
     return [*lines, "", f"{total} of the grid's {len(full)} cells have results."]
 

@@ -41,14 +41,16 @@ TINY = 36  # the smallest frame the CNN takes
 QUICK = {"num_workers": 0, "threads": 1}
 
 
-def _fake_result(out, task, method, seed, score):
+def _fake_result(out, task, method, seed, score, minutes=10.0):
     folder = Run(task, method, seed).folder(out)
     folder.mkdir(parents=True)
+    result = {"mean": score * 1000, "std": 1.0, "normalized_score": score, "wall_time_s": 60.0}
     payload = {
-        "results": {method: {"mean": score * 1000, "std": 1.0, "normalized_score": score}},
+        "results": {method: result},
         "task": task,
         "method": method,
         "seed": seed,
+        "train_wall_time_s": minutes * 60 - 60.0,
     }
     (folder / RESULTS).write_text(json.dumps(payload))
 
@@ -59,7 +61,7 @@ def test_report_gives_seed_means_and_the_improvement_over_scratch(tmp_path):
         _fake_result(tmp_path, "walker-walk", "bc-smart-exploratory", seed, p)
     for seed, score in enumerate([0.5, 0.6, 0.55]):
         _fake_result(tmp_path, "walker-walk", "bc-smart-random", seed, score)
-    _fake_result(tmp_path, "finger-spin", "bc-scratch", 0, 0.5)
+    _fake_result(tmp_path, "finger-spin", "bc-scratch", 0, 0.5, minutes=30.0)
     _fake_result(tmp_path, "finger-spin", "bc-smart-exploratory", 0, 0.4)
     rows = {(r["task"], r["method"]): r for r in summarize(collect_results(tmp_path))}
     walker = rows[("walker-walk", "bc-smart-exploratory")]
@@ -92,8 +94,11 @@ def test_report_gives_seed_means_and_the_improvement_over_scratch(tmp_path):
         table
     )
     # What the table rests on: 11 cells, of 30 per BC method over the ten tasks and 3 seeds.
-    assert "| bc-scratch | 4 | 30 |" in table and "| bc-smart-random | 3 | 30 |" in table
-    assert "| bc-dt | 0 | 12 |" in table and "11 of the grid's 198 cells have results" in table
+    # and the median minutes of a finished cell (training and evaluation): 10, 10, 10 and 30.
+    assert (
+        "| bc-scratch | 4 | 30 | 10.0 |" in table and "| bc-smart-random | 3 | 30 | 10.0 |" in table
+    )
+    assert "| bc-dt | 0 | 12 | - |" in table and "11 of the grid's 198 cells have results" in table
     assert (tmp_path / "paper_table.png").stat().st_size > 0
     # The pretrained checkpoints' cards get their measured results, once however often rerun.
     card = tmp_path / "zoo" / "smart-exploratory" / "README.md"
