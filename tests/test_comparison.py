@@ -15,7 +15,7 @@ from safetensors.torch import load_file
 
 from smart_agents import SMARTPolicy
 from smart_agents import zoo as zoo_registry
-from smart_agents.catalog import PAPER_PRETRAIN_TASKS
+from smart_agents.catalog import PAPER_PRETRAIN_TASKS, get_task
 from smart_agents.comparison import (
     CARD_SECTION,
     METHODS,
@@ -199,6 +199,23 @@ def test_a_cell_whose_start_another_process_pretrains_is_passed_over_and_retried
     assert left == [runs[0]]
     assert (runs[1].folder(cfg.out) / RESULTS).is_file()
     assert not (runs[0].folder(cfg.out) / RESULTS).exists()
+
+
+def test_rtg_cells_finetune_a_return_conditioned_head_on_sampled_replay(tmp_path):
+    task = "cartpole-balance"
+    cfg = GridConfig(tmp_path / "data", tmp_path / "results", tmp_path / "runs")
+    write_synthetic(layout.downstream(cfg.data, "rtg", task), task, [40, 40], size=84)
+    recipe = Recipe(steps=2, batch_size=2, episodes=1, overrides=QUICK)
+    run_grid(grid([task], ["rtg-scratch", "rtg-smart-exploratory"], [0]), recipe, cfg)
+    for method in ("rtg-scratch", "rtg-smart-exploratory"):
+        payload = json.loads(Run(task, method, 0).folder(cfg.out).joinpath(RESULTS).read_text())
+        policy = SMARTPolicy.from_pretrained(payload["checkpoint"])
+        assert policy.model.config.policy_head == "rtg" and policy.task == task
+        # Returns scaled by the task's expert score, and each episode asks for that score.
+        expert = get_task(task).expert_score
+        assert policy.model.config.rtg_scale == expert and policy.target_return == expert
+    table = report(cfg.out).read_text()
+    assert "## RTG from Sampled Replay" in table and "| rtg-scratch | 1 | 30 |" in table
 
 
 def test_a_cell_whose_inputs_are_not_made_yet_waits_and_the_rest_run(tmp_path, capsys, monkeypatch):
