@@ -262,6 +262,23 @@ def test_the_package_zoo_binds_smart_exploratory_to_its_cartpole_policy():
     assert entry is not None and entry.name == "smart-exploratory-bc-cartpole-balance"
 
 
+@pytest.mark.parametrize(
+    "name, data", [("smart-exploratory", "exploratory"), ("smart-random", "random")]
+)
+def test_the_package_zoo_holds_both_pretrained_checkpoints_of_one_recipe(name, data):
+    from smart_agents.catalog import PAPER_PRETRAIN_TASKS
+    from smart_agents.pretrain import RECIPE_PRESET, RECIPE_STEPS
+
+    policy = SMARTPolicy.from_pretrained(name)  # offline, its sha256 checked
+    assert policy.model.config.policy_head is None and sorted(policy.meta.tasks) == sorted(
+        PAPER_PRETRAIN_TASKS
+    )
+    training = json.loads((resources.zoo_dir() / name / "config.json").read_text())["training"]
+    assert training["finished"] and training["steps"] == RECIPE_STEPS
+    assert training["model_preset"] == RECIPE_PRESET
+    assert all(Path(d).parts[1] == data for d in training["datasets"])
+
+
 def test_a_registered_description_keeps_its_unicode_readable_and_round_trips(zoo_dir):
     text = 'return 288.7 ± 37.6, "quoted"\tand → on'
     zoo.register("tiny-bc", zoo_dir / "tiny-bc", text, zoo_dir=zoo_dir)
