@@ -748,7 +748,8 @@ def _table(rows: list[dict[str, Any]], methods: list[str]) -> list[str]:
 def report(out: Path) -> Path | None:
     """Write ``paper_table.md``, ``paper_table.png`` and ``finetuning_curves.png`` from the
     results under ``out``."""
-    rows = summarize(collect_results(out))
+    scores = collect_results(out)
+    rows = summarize(scores)
     if not rows:
         return None
     methods = _ordered((r["method"] for r in rows), list(METHODS))
@@ -769,12 +770,13 @@ def report(out: Path) -> Path | None:
         rels = [x for x in rels if x is not None]
         if rels:
             wins = sum(x > 0 for x in rels)
+            won, pairs = seed_wins(scores, method)
             lines.append(
-                f"- {method}: beats Scratch on {wins} of {len(rels)} tasks, mean relative "
-                f"improvement {np.mean(rels):+.1%}"
+                f"- {method}: beats Scratch on {wins} of {len(rels)} tasks (on {won} of {pairs} "
+                f"task-seed pairs), mean relative improvement {np.mean(rels):+.1%}"
             )
     lines += ["", "## Targets", "", *targets(rows)]
-    lines += ["", "## Cells run", "", *coverage(collect_results(out), cell_minutes(out))]
+    lines += ["", "## Cells run", "", *coverage(scores, cell_minutes(out))]
     path = out / "paper_table.md"
     atomic_write_text(path, "\n".join(lines) + "\n")
     plot_grid(rows, out / "paper_table.png")
@@ -793,6 +795,21 @@ def cell_minutes(out: Path) -> dict[str, list[float]]:
         if train_s is not None and eval_s is not None:
             minutes.setdefault(payload["method"], []).append((train_s + eval_s) / 60)
     return minutes
+
+
+def seed_wins(scores: dict[tuple[str, str], dict[int, float]], method: str) -> tuple[int, int]:
+    """On how many (task, seed) pairs ``method`` scores above its family's Scratch, of the
+    pairs both have: how often it wins, beside by how much on average."""
+    scratch = SCRATCH[METHODS[method].family]
+    won = pairs = 0
+    for (task, m), by_seed in scores.items():
+        if m != method:
+            continue
+        base = scores.get((task, scratch), {})
+        for seed in set(by_seed) & set(base):
+            pairs += 1
+            won += by_seed[seed] > base[seed]
+    return won, pairs
 
 
 def coverage(

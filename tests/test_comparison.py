@@ -85,7 +85,9 @@ def test_report_gives_seed_means_and_the_improvement_over_scratch(tmp_path):
     table = report(tmp_path).read_text()
     assert "0.600 ± 0.082 (+20%)" in table
     assert "| finger-spin | 0.500 [1] | 0.400 (-20%) [1] |" in table  # no spread from one seed
-    assert "beats Scratch on 1 of 2 tasks, mean relative improvement +0.0%" in table
+    # walker-walk wins on all three seeds, finger-spin loses its one.
+    assert "beats Scratch on 1 of 2 tasks (on 3 of 4 task-seed pairs), mean relative" in table
+    assert "mean relative improvement +0.0%" in table
     # 1 win of 2 tasks is short of 8 of 10 (scaled: 1.6 of 2), and +0% of +20%
     assert "bc-smart-exploratory beats Scratch on 1 of 2 tasks, mean +0.0%" in table
     assert "**missed**" in table and "not complete" in table
