@@ -1003,7 +1003,7 @@ def add_paper_table(subparsers) -> None:
     p.add_argument("--out", default=str(GridConfig.out), help="results.json files and the report")
     p.add_argument("--data", default=str(GridConfig.data), help="the zoo's datasets (build_zoo)")
     p.add_argument("--runs", default=str(GridConfig.runs), help="training state, not committed")
-    p.add_argument("--tasks", nargs="+", default=list(PAPER_TASKS))
+    p.add_argument("--tasks", nargs="+", default=list(PAPER_TASKS), help="default: the paper's ten")
     p.add_argument(
         "--methods",
         nargs="+",
@@ -1012,7 +1012,9 @@ def add_paper_table(subparsers) -> None:
         metavar="METHOD",
         help=f"of {', '.join(METHODS)} (default: all)",
     )
-    p.add_argument("--seeds", nargs="+", type=int, default=list(GRID_SEEDS))
+    p.add_argument(
+        "--seeds", nargs="+", type=int, default=list(GRID_SEEDS), help="default: %(default)s"
+    )
     p.add_argument(
         "--jobs",
         type=int,
