@@ -775,7 +775,7 @@ def report(out: Path) -> Path | None:
                 f"- {method}: beats Scratch on {wins} of {len(rels)} tasks (on {won} of {pairs} "
                 f"task-seed pairs), mean relative improvement {np.mean(rels):+.1%}"
             )
-    lines += ["", "## Targets", "", *targets(rows)]
+    lines += ["", "## Targets", "", *targets(rows, scores)]
     lines += ["", "## Cells run", "", *coverage(scores, cell_minutes(out))]
     path = out / "paper_table.md"
     atomic_write_text(path, "\n".join(lines) + "\n")
@@ -840,8 +840,11 @@ TARGETS = {"bc-smart-exploratory": (8, 0.20), "rtg-smart-exploratory": (7, None)
 RANDOM_TO_EXPLORATORY = 0.9  # smart-random's mean normalised score / smart-exploratory's
 
 
-def targets(rows: list[dict[str, Any]]) -> list[str]:
-    """Each target, what the results give, and whether it is met (on the tasks there so far)."""
+def targets(
+    rows: list[dict[str, Any]], scores: dict[tuple[str, str], dict[int, float]]
+) -> list[str]:
+    """Each target, what the results give, and whether it is met (on the tasks there so far;
+    smart-random against smart-exploratory on the task-seed pairs both have)."""
     lines = []
     for method, (wins_needed, rel_needed) in TARGETS.items():
         rels = [r["relative_improvement"] for r in rows if r["method"] == method]
@@ -859,18 +862,20 @@ def targets(rows: list[dict[str, Any]]) -> list[str]:
             f"- {method} beats Scratch on {wins} of {len(rels)} tasks, mean {mean_rel:+.1%} "
             f"(target: {need}): **{'met' if met else 'missed'}**"
         )
-    means = {
-        m: {r["task"]: r["mean"] for r in rows if r["method"] == m}
-        for m in ("bc-smart-random", "bc-smart-exploratory")
+    pairs = {
+        (task, seed): (scores[(task, "bc-smart-random")][seed], explo[seed])
+        for (task, method), explo in scores.items()
+        if method == "bc-smart-exploratory"
+        for seed in set(explo) & set(scores.get((task, "bc-smart-random"), {}))
     }
-    both = sorted(set(means["bc-smart-random"]) & set(means["bc-smart-exploratory"]))
-    if both:
-        explo = np.mean([means["bc-smart-exploratory"][t] for t in both])
-        ratio = np.mean([means["bc-smart-random"][t] for t in both]) / explo if explo else np.nan
+    if pairs:
+        random_mean, explo_mean = np.mean(list(pairs.values()), axis=0)
+        ratio = random_mean / explo_mean if explo_mean else np.nan
+        tasks = len({task for task, _ in pairs})
         lines.append(
             f"- bc-smart-random's mean normalised score is {ratio:.2f}x bc-smart-exploratory's "
-            f"on {len(both)} tasks (target: >= {RANDOM_TO_EXPLORATORY}x): "
-            f"**{'met' if ratio >= RANDOM_TO_EXPLORATORY else 'missed'}**"
+            f"on {tasks} tasks ({len(pairs)} task-seed pairs) (target: >= "
+            f"{RANDOM_TO_EXPLORATORY}x): **{'met' if ratio >= RANDOM_TO_EXPLORATORY else 'missed'}**"
         )
     if lines and len({r["task"] for r in rows}) < len(PAPER_TASKS):
         lines.append("- (the grid is not complete: win counts are scaled to the tasks so far)")

@@ -62,6 +62,7 @@ def test_report_gives_seed_means_and_the_improvement_over_scratch(tmp_path):
     for seed, score in enumerate([0.5, 0.6, 0.55]):
         _fake_result(tmp_path, "walker-walk", "bc-smart-random", seed, score)
     _fake_result(tmp_path, "finger-spin", "bc-scratch", 0, 0.5, minutes=30.0)
+    _fake_result(tmp_path, "finger-spin", "bc-smart-random", 1, 0.9)
     _fake_result(tmp_path, "finger-spin", "bc-smart-exploratory", 0, 0.4)
     rows = {(r["task"], r["method"]): r for r in summarize(collect_results(tmp_path))}
     walker = rows[("walker-walk", "bc-smart-exploratory")]
@@ -92,15 +93,14 @@ def test_report_gives_seed_means_and_the_improvement_over_scratch(tmp_path):
     assert "bc-smart-exploratory beats Scratch on 1 of 2 tasks, mean +0.0%" in table
     assert "**missed**" in table and "not complete" in table
     assert "some cells have only 1 of the 3 seeds so far" in table  # finger-spin's
-    assert "bc-smart-random's mean normalised score is 0.92x bc-smart-exploratory's on 1 tasks" in (
-        table
-    )
-    # What the table rests on: 11 cells, of 30 per BC method over the ten tasks and 3 seeds.
+    # On the task-seed pairs both have: finger-spin's seed 1 has no smart-exploratory to match.
+    assert "is 0.92x bc-smart-exploratory's on 1 tasks (3 task-seed pairs)" in table
+    # What the table rests on: 12 cells, of 30 per BC method over the ten tasks and 3 seeds.
     # and the median minutes of a finished cell (training and evaluation): 10, 10, 10 and 30.
     assert (
-        "| bc-scratch | 4 | 30 | 10.0 |" in table and "| bc-smart-random | 3 | 30 | 10.0 |" in table
+        "| bc-scratch | 4 | 30 | 10.0 |" in table and "| bc-smart-random | 4 | 30 | 10.0 |" in table
     )
-    assert "| bc-dt | 0 | 12 | - |" in table and "11 of the grid's 198 cells have results" in table
+    assert "| bc-dt | 0 | 12 | - |" in table and "12 of the grid's 198 cells have results" in table
     assert (tmp_path / "paper_table.png").stat().st_size > 0
     # The pretrained checkpoints' cards get their measured results, once however often rerun.
     card = tmp_path / "zoo" / "smart-exploratory" / "README.md"
