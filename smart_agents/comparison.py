@@ -685,6 +685,15 @@ def collect_results(out: Path) -> dict[tuple[str, str], dict[int, float]]:
     return scores
 
 
+def paired(
+    scores: dict[tuple[str, str], dict[int, float]], task: str, method: str, other: str
+) -> list[tuple[float, float]]:
+    """(``method``'s score, ``other``'s) on each seed of ``task`` both have, in seed order: a
+    grid part-way through compares methods on the same seeds only."""
+    ours, theirs = scores.get((task, method), {}), scores.get((task, other), {})
+    return [(ours[s], theirs[s]) for s in sorted(set(ours) & set(theirs))]
+
+
 def summarize(scores: dict[tuple[str, str], dict[int, float]]) -> list[dict[str, Any]]:
     """One row per (task, method): seed mean and std of the normalised score, relative
     improvement over the same family's Scratch, and the seeds it has.
@@ -694,12 +703,10 @@ def summarize(scores: dict[tuple[str, str], dict[int, float]]) -> list[dict[str,
     rows = []
     for (task, method), by_seed in sorted(scores.items()):
         values = np.array(list(by_seed.values()))
-        scratch = scores.get((task, SCRATCH[METHODS[method].family]), {})
-        paired = sorted(set(by_seed) & set(scratch))
+        pairs = paired(scores, task, method, SCRATCH[METHODS[method].family])
         rel = None
-        if paired and method not in SCRATCH.values():
-            base = float(np.mean([scratch[s] for s in paired]))
-            ours = float(np.mean([by_seed[s] for s in paired]))
+        if pairs and method not in SCRATCH.values():
+            ours, base = (float(x) for x in np.mean(pairs, axis=0))
             rel = (ours - base) / base if base else None
         rows.append(
             {
@@ -779,7 +786,7 @@ def report(out: Path) -> Path | None:
     lines += ["", "## Cells run", "", *coverage(scores, cell_minutes(out))]
     path = out / "paper_table.md"
     atomic_write_text(path, "\n".join(lines) + "\n")
-    plot_grid(rows, out / "paper_table.png")
+    plot_grid(rows, scores, out / "paper_table.png")
     plot_curves(out, out / "finetuning_curves.png")
     return path
 
@@ -801,15 +808,8 @@ def seed_wins(scores: dict[tuple[str, str], dict[int, float]], method: str) -> t
     """On how many (task, seed) pairs ``method`` scores above its family's Scratch, of the
     pairs both have: how often it wins, beside by how much on average."""
     scratch = SCRATCH[METHODS[method].family]
-    won = pairs = 0
-    for (task, m), by_seed in scores.items():
-        if m != method:
-            continue
-        base = scores.get((task, scratch), {})
-        for seed in set(by_seed) & set(base):
-            pairs += 1
-            won += by_seed[seed] > base[seed]
-    return won, pairs
+    pairs = [p for task, m in scores if m == method for p in paired(scores, task, m, scratch)]
+    return sum(ours > base for ours, base in pairs), len(pairs)
 
 
 def coverage(
@@ -862,16 +862,16 @@ def targets(
             f"- {method} beats Scratch on {wins} of {len(rels)} tasks, mean {mean_rel:+.1%} "
             f"(target: {need}): **{'met' if met else 'missed'}**"
         )
-    pairs = {
-        (task, seed): (scores[(task, "bc-smart-random")][seed], explo[seed])
-        for (task, method), explo in scores.items()
-        if method == "bc-smart-exploratory"
-        for seed in set(explo) & set(scores.get((task, "bc-smart-random"), {}))
+    by_task = {
+        task: paired(scores, task, "bc-smart-random", "bc-smart-exploratory")
+        for task, method in scores
+        if method == "bc-smart-random"
     }
+    pairs = [p for task_pairs in by_task.values() for p in task_pairs]
     if pairs:
-        random_mean, explo_mean = np.mean(list(pairs.values()), axis=0)
+        random_mean, explo_mean = np.mean(pairs, axis=0)
         ratio = random_mean / explo_mean if explo_mean else np.nan
-        tasks = len({task for task, _ in pairs})
+        tasks = sum(bool(task_pairs) for task_pairs in by_task.values())
         lines.append(
             f"- bc-smart-random's mean normalised score is {ratio:.2f}x bc-smart-exploratory's "
             f"on {tasks} tasks ({len(pairs)} task-seed pairs) (target: >= "
@@ -888,11 +888,12 @@ def targets(
     return lines
 
 
-def plot_grid(rows: list[dict[str, Any]], path: Path) -> Path:
+def plot_grid(
+    rows: list[dict[str, Any]], scores: dict[tuple[str, str], dict[int, float]], path: Path
+) -> Path:
     """Per-task bars of each method's seed mean, with every seed as a dot; one panel per family."""
     from matplotlib.figure import Figure
 
-    scores = collect_results(path.parent)
     families = [f for f in SCRATCH if any(METHODS[r["method"]].family == f for r in rows)]
     tasks = _ordered((r["task"] for r in rows), PAPER_TASKS)
     fig = Figure(figsize=(max(6.0, 1.1 * len(tasks)), 3.2 * len(families)), layout="constrained")
