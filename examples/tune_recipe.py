@@ -11,12 +11,21 @@ tasks' demonstrations, with 10% of their episodes held out:
 - a knob keeps the value with the best mean score over tasks and both starts, then the next
   knob is searched from there.
 
+``--family bc`` (the default) searches every knob on the expert demonstrations from a base
+recipe; ``--family rtg`` checks the grid's recipe (``smart_agents.comparison.Recipe``, BC's
+result) on Sampled Replay with the RTG starts, searching only the knobs of ``RTG_SEARCH``: the
+grid has one recipe, which should serve both families. ``keep`` (the weights a run ends with:
+its lowest validation loss's or its last step's) is chosen after training, so its candidates
+share one run.
+
 Every run is a grid cell (``smart_agents.comparison.learn``) under ``--out``, so a rerun skips
 what is done, and a second process with the same arguments shares the work (each candidate is
-locked while it trains; ``OMP_NUM_THREADS=1`` for each of two processes on two cores). Writes ``tuning.json`` (every candidate's figures) and ``tuning.md`` (the table and
-the chosen recipe) in ``--out``.
+locked while it trains; ``OMP_NUM_THREADS=1`` for each of two processes on two cores).
+Writes ``tuning.json`` (every candidate's figures) and ``tuning.md`` (the table and the chosen
+recipe) in ``--out``, ``tuning-rtg.*`` for ``--family rtg``.
 
     python examples/tune_recipe.py                       # walker-walk, the default search
+    python examples/tune_recipe.py --family rtg          # the RTG check of the grid's recipe
     python examples/tune_recipe.py --tasks walker-walk cartpole-balance --episodes 10
 """
 
@@ -36,20 +45,30 @@ from smart_agents.evaluate import evaluate
 from smart_agents.files import atomic_write_json, atomic_write_text, exclusive_lock
 
 TUNING_EVAL_SEED = 200_000  # held-aside episodes: never the grid's (100000 + i)
-BASE = Recipe(steps=1000, batch_size=32, lr=6e-4, holdout=0.1, val_every=50, episodes=20)
+# The search was first run keeping each run's lowest validation loss's weights; keep comes last.
+BASE = Recipe(
+    steps=1000, batch_size=32, lr=6e-4, holdout=0.1, val_every=50, keep="best-val", episodes=20
+)
 SEARCH = {  # knob: values, in the order they are searched
     "augment_shift": [0, 4],
     "body_lr_scale": [1.0, 0.3, 0.1],
     "lr": [3e-4, 6e-4, 1e-3],
     # At most ~1000: the main job runs two cells (plus 50 evaluation episodes each) in 15 min.
     "steps": [500, 1000],
+    "keep": ["best-val", "last"],  # every KEEP value, the base's first
 }
-STARTS = ("bc-scratch", "bc-smart-exploratory")
+AFTER_TRAINING = ("keep",)  # knobs that only pick which of a run's weights are scored
+RTG_SEARCH = ("keep",)  # BC's recipe otherwise: one RTG run per start and task
+STARTS = {
+    "bc": ("bc-scratch", "bc-smart-exploratory"),
+    "rtg": ("rtg-scratch", "rtg-smart-exploratory"),
+}
 
 
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--tasks", nargs="+", default=["walker-walk"])
+    p.add_argument("--family", choices=sorted(STARTS), default="bc")
     p.add_argument("--episodes", type=int, default=BASE.episodes, help="held-aside episodes")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--data", default="data")
@@ -59,10 +78,14 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def candidate_path(run: Run, recipe: Recipe, cfg: GridConfig) -> Path:
+    key = _key(run, recipe, SEARCH)
+    return cfg.out / "candidates" / run.task / run.method / f"{key}.json"
+
+
+def _key(run: Run, recipe: Recipe, knobs) -> str:
     if METHODS[run.method].scratch:  # random weights have no pretrained body to slow down
         recipe = dataclasses.replace(recipe, body_lr_scale=1.0)
-    key = "-".join(f"{k}{getattr(recipe, k)}" for k in SEARCH)
-    return cfg.out / "candidates" / run.task / run.method / f"{key}.json"
+    return "-".join(f"{k}{getattr(recipe, k)}" for k in knobs)
 
 
 def score(run: Run, recipe: Recipe, cfg: GridConfig, episodes: int) -> dict:
@@ -70,9 +93,10 @@ def score(run: Run, recipe: Recipe, cfg: GridConfig, episodes: int) -> dict:
     path = candidate_path(run, recipe, cfg)
     if path.is_file():
         return json.loads(path.read_text())
-    key = path.stem
     t0 = time.perf_counter()
-    runs = dataclasses.replace(cfg, runs=cfg.runs / key)
+    # Candidates that differ only in ``keep`` share one run: it resumes finished, trains nothing.
+    training = [k for k in SEARCH if k not in AFTER_TRAINING]
+    runs = dataclasses.replace(cfg, runs=cfg.runs / _key(run, recipe, training))
     last = learn(run, recipe, runs)
     policy = load_any_policy(str(last), task=run.task)
     result = evaluate(policy, run.task, n_episodes=episodes, seed=TUNING_EVAL_SEED)
@@ -114,13 +138,18 @@ def score_all(cells: list[Run], recipe: Recipe, cfg: GridConfig, episodes: int) 
 def main(argv=None) -> Recipe:
     args = parse_args(argv)
     cfg = GridConfig(Path(args.data), Path(args.out), Path(args.runs))
-    recipe = dataclasses.replace(BASE, episodes=args.episodes)
+    if args.family == "bc":
+        recipe, knobs, name = dataclasses.replace(BASE, episodes=args.episodes), SEARCH, "tuning"
+    else:  # the grid's recipe (BC's search chose it), RTG's knobs only
+        recipe = Recipe(episodes=args.episodes)
+        knobs, name = {k: SEARCH[k] for k in RTG_SEARCH}, f"tuning-{args.family}"
+    starts = STARTS[args.family]
     rows, lines = [], []
-    for knob, values in SEARCH.items():
+    for knob, values in knobs.items():
         means = {}
         for value in values:
             candidate = dataclasses.replace(recipe, **{knob: value})
-            cells = [Run(task, method, args.seed) for task in args.tasks for method in STARTS]
+            cells = [Run(task, method, args.seed) for task in args.tasks for method in starts]
             found = score_all(cells, candidate, cfg, args.episodes)
             rows += found
             means[value] = float(np.mean([r["held_aside_score"] for r in found]))
@@ -131,17 +160,19 @@ def main(argv=None) -> Recipe:
             print(lines[-1], flush=True)
         recipe = dataclasses.replace(recipe, **{knob: max(means, key=means.get)})
     chosen = {k: getattr(recipe, k) for k in SEARCH}
-    atomic_write_json(Path(args.out) / "tuning.json", {"chosen": chosen, "candidates": rows})
+    atomic_write_json(Path(args.out) / f"{name}.json", {"chosen": chosen, "candidates": rows})
+    data = {"bc": "demonstrations", "rtg": "Sampled Replay episodes"}[args.family]
     text = "\n".join(
         [
-            "# The finetuning recipe, chosen on held-aside episodes",
+            f"# The {args.family.upper()} finetuning recipe, chosen on held-aside episodes",
             "",
-            f"Tasks: {', '.join(args.tasks)}; starts: {', '.join(STARTS)}; seed {args.seed}; "
+            f"Tasks: {', '.join(args.tasks)}; starts: {', '.join(starts)}; seed {args.seed}; "
             f"{args.episodes} episodes seeded from {TUNING_EVAL_SEED}. Every candidate holds "
-            f"out {BASE.holdout:.0%} of the demonstrations and keeps the weights of its lowest "
-            "validation loss on them. Scratch has no pretrained body, so its candidates that "
-            "differ only in `body_lr_scale` are one run. Made by "
-            "`python examples/tune_recipe.py`.",
+            f"out {recipe.holdout:.0%} of the {data} and ends with the weights `keep` names: "
+            "those of its lowest validation loss on them (`best-val`) or of its last step. "
+            "Scratch has no pretrained body, so its candidates that differ only in "
+            "`body_lr_scale` are one run. Made by "
+            f"`python examples/tune_recipe.py --family {args.family}`.",
             "",
             "| knob | value | mean held-aside score | per start | mean best validation loss |",
             "|---|---:|---:|---|---:|",
@@ -151,7 +182,7 @@ def main(argv=None) -> Recipe:
             "",
         ]
     )
-    atomic_write_text(Path(args.out) / "tuning.md", text)
+    atomic_write_text(Path(args.out) / f"{name}.md", text)
     print(f"chosen: {chosen}")
     return recipe
 

@@ -124,6 +124,9 @@ class Run:
         return out / self.task / self.method / f"seed{self.seed}"
 
 
+KEEP = ("last", "best-val")  # the weights a finetuning run ends with
+
+
 @dataclass
 class Recipe:
     """The finetuning recipe every method and its Scratch baseline share (``FinetuneConfig``
@@ -135,12 +138,18 @@ class Recipe:
     lr: float = 1e-3
     body_lr_scale: float = 1.0
     augment_shift: int = 4
-    # 10% of the demonstrations held out; the last checkpoint is the lowest validation loss's.
+    # 10% of the training episodes held out, for the validation loss every 50 steps.
     holdout: float = 0.1
     val_every: int = 50
     early_stop_patience: int = 0
+    # The weights a cell ends with (KEEP): its last step's, or its lowest validation loss's.
+    keep: str = "last"
     episodes: int = 50
     overrides: dict[str, Any] = field(default_factory=dict)  # more TrainConfig fields
+
+    def __post_init__(self) -> None:
+        if self.keep not in KEEP:
+            raise ValueError(f"Recipe.keep must be one of {KEEP}, got {self.keep!r}")
 
 
 def _recipe_fields() -> list[dataclasses.Field]:
@@ -151,7 +160,10 @@ def add_recipe_flags(parser) -> None:
     """One ``--flag`` per :class:`Recipe` field, defaulting to the grid's recipe."""
     for f in _recipe_fields():
         flag = "--" + f.name.replace("_", "-")
-        parser.add_argument(flag, type=type(f.default), default=f.default, help="%(default)s")
+        choices = KEEP if f.name == "keep" else None
+        parser.add_argument(
+            flag, type=type(f.default), default=f.default, choices=choices, help="%(default)s"
+        )
 
 
 def recipe_from_args(args) -> Recipe:
@@ -290,7 +302,7 @@ def _train_config(run: Run, recipe: Recipe, folder: Path):
         seed=run.seed,
         holdout=recipe.holdout,
         val_every=recipe.val_every,
-        restore_best_val=recipe.holdout > 0 and recipe.val_every > 0,
+        restore_best_val=recipe.keep == "best-val" and recipe.holdout > 0 and recipe.val_every > 0,
         early_stop_patience=recipe.early_stop_patience,
         **recipe.overrides,
     )

@@ -221,13 +221,14 @@ def finetune(
     auxiliary = None
     if cfg.auxiliary:
         auxiliary = PretrainObjective(ObjectiveConfig(), train_cfg.epochs, model.config.context_len)
+    objective = PolicyObjective(auxiliary, shift=cfg.augment_shift)
     meta = CheckpointMeta(
         model=model.config,
         action_layout=layout,
         tasks=[spec.name],
         render=facts.render,
         action_repeat=facts.action_repeat,
-        objectives=PolicyObjective(auxiliary).to_dict(),
+        objectives=objective.to_dict(),
         training={
             "kind": "finetune",
             "method": cfg.method,
@@ -266,7 +267,7 @@ def finetune(
     fresh = HEAD_PREFIXES[cfg.method] + (ACTION_SPACE_PREFIXES if new_space else ())
     trainer = Trainer(
         model,
-        PolicyObjective(auxiliary, shift=cfg.augment_shift),
+        objective,
         dataset,
         train_cfg,
         meta,

@@ -612,10 +612,11 @@ class Trainer:
         if self.best_val is None or losses["loss"] < self.best_val[1]:
             self.best_val = (self.step, losses["loss"])
             self._stale_validations = 0
-            if self.cfg.restore_best_val:
-                self._best_val_weights = {
-                    k: v.detach().cpu().clone() for k, v in self.model.state_dict().items()
-                }
+            # Kept even when the run ends with its last weights: a finished run resumed with
+            # restore_best_val then ends with these, without training again.
+            self._best_val_weights = {
+                k: v.detach().cpu().clone() for k, v in self.model.state_dict().items()
+            }
         else:
             self._stale_validations += 1
 
@@ -700,10 +701,12 @@ class Trainer:
             if self.best_val is not None:
                 extra["best_val_step"], extra["best_val_loss"] = self.best_val
                 extra["stopped_early"] = self.stopped_early
-            if finished and self._best_val_weights is not None:
+            if finished and self.cfg.restore_best_val and self._best_val_weights is not None:
                 # Early stopping's result: the weights of the lowest validation loss.
                 self.model.load_state_dict(self._best_val_weights)
                 extra["weights_from_step"] = self.best_val[0]
+            elif finished:
+                extra["weights_from_step"] = self.step
             last = self.save_policy_checkpoint("last", extra)
         if self._stop_signal is not None and not finished:
             raise KeyboardInterrupt(

@@ -207,8 +207,9 @@ def test_rtg_cells_finetune_a_return_conditioned_head_on_sampled_replay(tmp_path
     task = "cartpole-balance"
     cfg = GridConfig(tmp_path / "data", tmp_path / "results", tmp_path / "runs")
     write_synthetic(layout.downstream(cfg.data, "rtg", task), task, [40, 40], size=84)
-    recipe = Recipe(steps=2, batch_size=2, episodes=1, overrides=QUICK)
-    run_grid(grid([task], ["rtg-scratch", "rtg-smart-exploratory"], [0]), recipe, cfg)
+    recipe = Recipe(steps=2, batch_size=2, episodes=1, holdout=0.5, val_every=1, overrides=QUICK)
+    runs = grid([task], ["rtg-scratch", "rtg-smart-exploratory"], [0])
+    run_grid(runs, recipe, cfg)
     for method in ("rtg-scratch", "rtg-smart-exploratory"):
         payload = json.loads(Run(task, method, 0).folder(cfg.out).joinpath(RESULTS).read_text())
         policy = SMARTPolicy.from_pretrained(payload["checkpoint"])
@@ -216,8 +217,15 @@ def test_rtg_cells_finetune_a_return_conditioned_head_on_sampled_replay(tmp_path
         # Returns scaled by the task's expert score, and each episode asks for that score.
         expert = get_task(task).expert_score
         assert policy.model.config.rtg_scale == expert and policy.target_return == expert
+        # The recipe keeps the last step's weights, whatever the validation loss did.
+        assert payload["recipe"]["keep"] == "last" == Recipe().keep
+        assert policy.meta.training["weights_from_step"] == 2
     table = report(cfg.out).read_text()
     assert "## RTG from Sampled Replay" in table and "| rtg-scratch | 1 | 30 |" in table
+    with pytest.raises(ValueError, match=r"another recipe \(keep 'last' -> 'best-val'\)"):
+        run_grid(runs, dataclasses.replace(recipe, keep="best-val"), cfg)
+    with pytest.raises(ValueError, match="Recipe.keep must be one of"):
+        Recipe(keep="first")
 
 
 def test_a_cell_whose_inputs_are_not_made_yet_waits_and_the_rest_run(tmp_path, capsys, monkeypatch):
@@ -343,7 +351,7 @@ def _recipe_search(tmp_path, monkeypatch, search: dict, starts: tuple[str, ...])
     job = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(job)
     monkeypatch.setattr(job, "SEARCH", search)
-    monkeypatch.setattr(job, "STARTS", starts)
+    monkeypatch.setattr(job, "STARTS", {"bc": starts})
     monkeypatch.setattr(
         job, "BASE", Recipe(steps=2, batch_size=2, holdout=0.3, val_every=1, overrides=QUICK)
     )
@@ -379,6 +387,19 @@ def test_scratch_candidates_that_differ_only_in_the_body_learning_rate_train_onc
     job.main(argv + ["--runs", str(tmp_path / "runs")])
     assert len(list((tmp_path / "r" / "candidates").rglob("*.json"))) == 1
     assert len(list((tmp_path / "runs").glob("*body_lr_scale*"))) == 1
+
+
+def test_the_kept_weights_are_searched_on_one_run_per_start(tmp_path, monkeypatch, capfd):
+    search = {"lr": [1e-3], "keep": ["best-val", "last"]}
+    job, argv = _recipe_search(tmp_path, monkeypatch, search, ("bc-smart-exploratory",))
+    job.main(argv + ["--runs", str(tmp_path / "runs"), "--episodes", "2"])
+    found = sorted((tmp_path / "r" / "candidates").rglob("*.json"))
+    assert [p.stem for p in found] == ["lr0.001-keepbest-val", "lr0.001-keeplast"]
+    (run,) = (tmp_path / "runs").glob("*/*/*/seed0")  # one training for both
+    assert [p.name for p in (tmp_path / "runs").glob("lr*")] == ["lr0.001"]
+    training = json.loads((run / "last" / "config.json").read_text())["training"]
+    assert training["weights_from_step"] == training["steps"] == 2  # "last" was scored last
+    assert capfd.readouterr().err.count("train:   0%") == 1  # the second resumed it finished
 
 
 def test_side_by_side_progress_reads_the_last_logged_step(tmp_path):

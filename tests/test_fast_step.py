@@ -276,8 +276,60 @@ def test_body_lr_scale_and_early_stopping_with_best_weights(tmp_path):
     result = finetune(cfg)
     val = read_csv_columns(tmp_path / "ft" / "val.csv")
     best_step = int(val["step"][np.argmin(val["val_loss"])])
-    training = json.loads((result.last / "config.json").read_text())["training"]
+    config = json.loads((result.last / "config.json").read_text())
+    training = config["training"]
     assert training["weights_from_step"] == best_step == training["best_val_step"]
+    assert config["objectives"]["shift"] == training["augment_shift"] == 2  # what it trained with
     if training["stopped_early"]:  # two validations without a new lowest, then stop
         assert len(val["step"]) - 1 - int(np.argmin(val["val_loss"])) == 2
         assert training["steps"] < 40
+
+
+def test_a_finished_run_resumed_keeps_the_weights_asked_for_without_training(tmp_path):
+    """The kept weights (lowest validation loss or last step) are chosen at the end, so a grid
+    cell can change that choice by resuming its finished run: nothing trains again."""
+    from safetensors.torch import load_file
+
+    from smart_agents.finetune import FinetuneConfig, finetune
+
+    data = str(write_synthetic(tmp_path / "d", "walker-walk", [20, 22, 24, 26, 28], size=SIZE))
+    train = TrainConfig(
+        out_dir=str(tmp_path / "ft"),
+        epochs=1,
+        steps_per_epoch=12,
+        batch_size=4,
+        num_workers=0,
+        precision="fp32",
+        lr=0.3,  # too high: here the validation loss is lowest at step 10, not at the end
+        threads=1,
+        holdout=0.3,
+        val_every=2,
+        val_batches=1,
+        log_every=2,
+    )
+    cfg = FinetuneConfig(
+        task="walker-walk", dataset=data, model_preset="tiny", eval_episodes=0, train=train
+    )
+
+    def kept(restore: bool) -> tuple[dict, dict]:
+        run = dataclasses.replace(cfg, train=dataclasses.replace(train, restore_best_val=restore))
+        last = finetune(run, resume=True).last
+        training = json.loads((last / "config.json").read_text())["training"]
+        return training, load_file(str(last / "model.safetensors"))
+
+    resume = tmp_path / "ft" / "resume"
+    at_end, end_weights = kept(False)
+    assert at_end["weights_from_step"] == at_end["steps"] == 12
+    final = {k[len("model.") :]: v for k, v in load_file(str(resume / "state.safetensors")).items()}
+    assert all(torch.equal(end_weights[k], final[k]) for k in end_weights)
+    logged = (tmp_path / "ft" / "log.csv").read_text()
+    best, best_weights = kept(True)
+    assert (tmp_path / "ft" / "log.csv").read_text() == logged  # resumed finished: no step ran
+    assert best["weights_from_step"] == best["best_val_step"] == at_end["best_val_step"]
+    lowest = load_file(str(resume / "best_val.safetensors"))
+    assert all(torch.equal(best_weights[k], lowest[k]) for k in best_weights)
+    if best["best_val_step"] < 12:  # the two choices are two sets of weights
+        assert any(not torch.equal(end_weights[k], best_weights[k]) for k in end_weights)
+    again, again_weights = kept(False)
+    assert again["weights_from_step"] == 12
+    assert all(torch.equal(end_weights[k], again_weights[k]) for k in end_weights)
