@@ -376,7 +376,9 @@ def run_one(
     method = method or METHODS[run.method]
     t0 = time.perf_counter()
     last = learn(run, recipe, grid_cfg, method)
-    train_s = time.perf_counter() - t0
+    train_s = training_seconds(last)
+    if train_s is None:  # a learner that does not record it: this call's time
+        train_s = time.perf_counter() - t0
     policy = load_any_policy(str(last), task=run.task)
     evaluation = evaluate(policy, run.task, n_episodes=recipe.episodes, seed=EVAL_SEED)
     folder = run.folder(grid_cfg.out)
@@ -393,6 +395,15 @@ def run_one(
         curve=train_curve(last.parent),
     )
     return json.loads((folder / RESULTS).read_text())
+
+
+def training_seconds(checkpoint: Path) -> float | None:
+    """The seconds a checkpoint's trainer trained, over every process that resumed it (None if
+    its ``config.json`` does not say): what a cell cost, however often it was resumed."""
+    config = checkpoint / "config.json"
+    if not config.is_file():
+        return None
+    return json.loads(config.read_text()).get("training", {}).get("wall_time_s")
 
 
 def run_side_by_side(

@@ -146,9 +146,18 @@ def test_a_cell_trains_evaluates_its_last_checkpoint_and_is_skipped_when_done(tm
     assert r["n_episodes"] == 1 and payload["checkpoint"].endswith("last")
     assert payload["recipe"]["steps"] == 2 and payload["start"] == "smart-exploratory"
     assert not list(cfg.out.rglob("*.safetensors"))  # training state stays under runs/
+    trained = json.loads(Path(payload["checkpoint"], "config.json").read_text())["training"]
+    assert payload["train_wall_time_s"] == trained["wall_time_s"] > 0
     capsys.readouterr()
     run_grid(runs, recipe, cfg)
     assert "done" in capsys.readouterr().out
+    # Scored again from its finished run (no results.json): the cost is still its training's.
+    (runs[0].folder(cfg.out) / RESULTS).unlink()
+    run_grid(runs, recipe, cfg)
+    again = json.loads((runs[0].folder(cfg.out) / RESULTS).read_text())
+    assert again["train_wall_time_s"] == payload["train_wall_time_s"]
+    returns = [p["results"]["bc-scratch"]["returns"] for p in (payload, again)]
+    assert returns[0] == returns[1]  # the same weights on the same episodes
     # Another recipe over the same results would mix two recipes in one table.
     with pytest.raises(ValueError, match=r"another recipe \(steps 2 -> 3\)"):
         run_grid(runs, dataclasses.replace(recipe, steps=3), cfg)
