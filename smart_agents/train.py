@@ -328,6 +328,7 @@ class Trainer:
         # Training wall time of earlier processes of this run (a resumed run adds its own).
         self.wall_time_before = 0.0
         self._fit_start = time.perf_counter()
+        self._fit_first_step = 0  # the step this process's fit() started from
         self._stop_signal: int | None = None
 
     # -- state ---------------------------------------------------------------------------
@@ -436,7 +437,10 @@ class Trainer:
         return True
 
     def wall_time(self) -> float:
-        """Seconds this run has trained, over every process that resumed it."""
+        """Seconds this run has trained, over every process that resumed it. A process that
+        ran no step (it resumed a finished run, e.g. to keep other weights) adds nothing."""
+        if self.step == self._fit_first_step and self.step > 0:
+            return self.wall_time_before
         return round(self.wall_time_before + time.perf_counter() - self._fit_start, 1)
 
     def save_policy_checkpoint(self, name: str, extra: dict[str, Any] | None = None) -> Path:
@@ -637,7 +641,7 @@ class Trainer:
             (self.out / "train_config.json").write_text(json.dumps(self.cfg.to_dict(), indent=2))
         previous = self._install_signal_handlers()
         self.model.train()
-        self._fit_start = time.perf_counter()
+        self._fit_start, self._fit_first_step = time.perf_counter(), self.step
         bar = tqdm(
             total=self.total_steps,
             initial=self.step,
