@@ -44,6 +44,7 @@ from typing import Any
 import numpy as np
 
 from smart_agents.catalog import PAPER_PRETRAIN_TASKS, PAPER_TASKS, get_task
+from smart_agents.checkpoint import CONFIG_NAME, read_config_json
 from smart_agents.data import layout
 from smart_agents.files import atomic_write_text, exclusive_lock, replace_dir
 
@@ -400,10 +401,10 @@ def run_one(
 def training_seconds(checkpoint: Path) -> float | None:
     """The seconds a checkpoint's trainer trained, over every process that resumed it (None if
     its ``config.json`` does not say): what a cell cost, however often it was resumed."""
-    config = checkpoint / "config.json"
-    if not config.is_file():
+    if not (checkpoint / CONFIG_NAME).is_file():
         return None
-    return json.loads(config.read_text()).get("training", {}).get("wall_time_s")
+    # Every learner's config.json has this field, whatever its format, so read the raw dict.
+    return read_config_json(checkpoint)[0].get("training", {}).get("wall_time_s")
 
 
 def run_side_by_side(
