@@ -11,7 +11,8 @@ batch of random frames. Configurations, each in its own process:
   the same steps (what ``run_side_by_side`` and the grid's background processes do);
 - ``shift``: ``random_shift`` (one uint8 gather) against its peer, DrQ's replicate padding in
   float then a crop per window (this library's previous implementation), at ``cpu_count``
-  threads; both give the same frames.
+  threads, each timed up to the frame encoder's input (``prepare_frames``: the compute dtype,
+  channels-last); both give the same frames.
 
 Throughput is steps per second summed over the processes; each figure is the faster of two
 interleaved rounds' median step.
@@ -105,21 +106,29 @@ def shift_worker(threads: int, repeats: int) -> dict:
     import torch
 
     from smart_agents.allocator import reuse_freed_memory
+    from smart_agents.model import prepare_frames
     from smart_agents.objectives import random_shift
+    from smart_agents.precision import autocast_dtype
 
     torch.set_num_threads(threads)
     reuse_freed_memory()  # as the trainer runs it
     frames = _batch(1)["obs"]
+    dtype = autocast_dtype("auto", torch.device("cpu"))
+
+    def encoder_input(shift, generator):
+        with torch.autocast("cpu", dtype=dtype or torch.float32, enabled=dtype is not None):
+            return prepare_frames(shift(frames, SHIFT, generator))
+
     same = torch.equal(
-        random_shift(frames, SHIFT, torch.Generator().manual_seed(1)),
-        pad_and_crop(frames, SHIFT, torch.Generator().manual_seed(1)),
+        encoder_input(random_shift, torch.Generator().manual_seed(1)),
+        encoder_input(pad_and_crop, torch.Generator().manual_seed(1)),
     )
     out: dict = {"same_frames": bool(same)}
     for name, fn in (("ours", random_shift), ("peer", pad_and_crop)):
         g, times = torch.Generator().manual_seed(0), []
         for _ in range(repeats + 1):
             t0 = time.perf_counter()
-            fn(frames, SHIFT, g)
+            encoder_input(fn, g)
             times.append(time.perf_counter() - t0)
         out[f"{name}_ms"] = 1000 * float(np.median(times[1:]))
     return out

@@ -261,7 +261,9 @@ def random_shift(frames: Tensor, pad: int, generator: torch.Generator | None = N
     offset per window keeps its frames consistent with each other and with its actions.
 
     Equal to padding by replication and cropping at the offset, but done as one uint8 gather of
-    clamped row and column indices: no float copy of the padded frames, no loop over windows."""
+    clamped row and column indices: no float copy of the padded frames, no loop over windows.
+    The result is channels-last in memory, the layout the frame encoder's convolutions take, so
+    :func:`~smart_agents.model.prepare_frames` converts it without transposing again."""
     if pad <= 0:
         return frames
     B, L, C, H, W = frames.shape
@@ -272,8 +274,9 @@ def random_shift(frames: Tensor, pad: int, generator: torch.Generator | None = N
     # Pixels last-but-one so that one advanced index picks (window, row, column) for every
     # frame and channel at once: (B, H, W, L * C).
     pixels = frames.reshape(B, L * C, H, W).permute(0, 2, 3, 1)
-    shifted = pixels[window, rows[:, :, None], cols[:, None, :]]
-    return shifted.permute(0, 3, 1, 2).reshape(B, L, C, H, W)
+    shifted = pixels[window, rows[:, :, None], cols[:, None, :]].view(B, H, W, L, C)
+    # Only whole (C,) pixels move here, into (B, L, H, W, C); viewed as (B, L, C, H, W).
+    return shifted.permute(0, 3, 1, 2, 4).contiguous().permute(0, 1, 4, 2, 3)
 
 
 def policy_loss(model: ControlTransformer, batch: dict[str, Tensor]) -> Tensor:

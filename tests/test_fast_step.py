@@ -235,6 +235,23 @@ def test_random_shift_is_replicate_padding_and_cropping():
     assert out.shape == frames.shape and out.dtype == torch.uint8
 
 
+def test_shifted_frames_reach_the_encoder_channels_last_without_a_copy():
+    """The shift hands the frames over in the convolutions' layout: the encoder's input is a
+    view of them, equal to converting a plain (B, L, C, H, W) copy."""
+    from smart_agents.model import prepare_frames
+    from smart_agents.objectives import random_shift
+
+    frames = torch.randint(0, 256, (3, 4, 3, 10, 10), dtype=torch.uint8)
+    out = random_shift(frames, 2, torch.Generator().manual_seed(0))
+    flat = out.reshape(-1, 3, 10, 10)
+    assert flat.data_ptr() == out.data_ptr()
+    assert flat.is_contiguous(memory_format=torch.channels_last)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        prepared, plain = prepare_frames(out), prepare_frames(out.contiguous())
+    assert prepared.dtype == torch.bfloat16 and torch.equal(prepared, plain)
+    assert prepared.stride() == plain.stride()
+
+
 def test_body_lr_scale_and_early_stopping_with_best_weights(tmp_path):
     from smart_agents.evaluate import read_csv_columns
     from smart_agents.finetune import FinetuneConfig, finetune
