@@ -1050,7 +1050,7 @@ def add_paper_table(subparsers) -> None:
         type=int,
         default=1,
         help="processes sharing the grid, cpu_count // jobs threads each (on 2 cores, "
-        "2 train 1.4x faster than 1: benchmarks/finetune_step.py)",
+        "2 train 1.1-1.6x faster than 1: benchmarks/finetune_step.py)",
     )
     p.add_argument("--report-only", action="store_true", help="only regenerate the report")
     p.add_argument(
