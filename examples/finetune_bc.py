@@ -34,12 +34,12 @@ from smart_agents.comparison import (
     GridConfig,
     Run,
     add_recipe_flags,
-    collect_results,
     recipe_from_args,
     run_side_by_side,
 )
 from smart_agents.data import collect, layout, open_dataset
 from smart_agents.evaluate import EvalResult, comparison_rows, markdown_table, write_results_json
+from smart_agents.report import collect_results
 
 # The unseen task where the grid shows pretraining's clearest gain (README, The comparison).
 DEFAULT_TASK = "walker-walk"

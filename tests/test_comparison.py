@@ -17,7 +17,6 @@ from smart_agents import SMARTPolicy
 from smart_agents import zoo as zoo_registry
 from smart_agents.catalog import PAPER_PRETRAIN_TASKS, get_task
 from smart_agents.comparison import (
-    CARD_SECTION,
     METHODS,
     PRETRAINED,
     RESULTS,
@@ -25,16 +24,13 @@ from smart_agents.comparison import (
     Method,
     Recipe,
     Run,
-    collect_results,
     grid,
-    report,
     run_grid,
-    summarize,
-    update_model_cards,
     zoo_policy_name,
 )
 from smart_agents.data import layout
 from smart_agents.files import exclusive_lock
+from smart_agents.report import CARD_SECTION, collect_results, report, summarize, update_model_cards
 from smart_agents.resources import zoo_dir
 
 TINY = 36  # the smallest frame the CNN takes

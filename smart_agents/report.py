@@ -1,0 +1,345 @@
+"""The comparison's report: the paper's table, its targets and figures, and the zoo's model
+cards, all regenerated from the ``results.json`` files the grid (:mod:`smart_agents.comparison`)
+leaves under its ``--out`` folder.
+
+Seed means and standard deviations per (task, method); the relative improvement over the
+family's Scratch on the seeds both have, so that a grid part-way through compares like with
+like; the issue's targets, judged on what is there so far.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from smart_agents.catalog import PAPER_TASKS
+from smart_agents.comparison import GRID_SEEDS, GRID_STARTS, METHODS, RESULTS, SCRATCH, grid
+from smart_agents.files import atomic_write_text
+
+
+def collect_results(out: Path) -> dict[tuple[str, str], dict[int, float]]:
+    """{(task, method): {seed: normalized score}} from every results.json under ``out``."""
+    scores: dict[tuple[str, str], dict[int, float]] = {}
+    for path in sorted(out.glob(f"*/*/seed*/{RESULTS}")):
+        payload = json.loads(path.read_text())
+        r = payload["results"][payload["method"]]
+        scores.setdefault((payload["task"], payload["method"]), {})[int(payload["seed"])] = float(
+            r["normalized_score"]
+        )
+    return scores
+
+
+def paired(
+    scores: dict[tuple[str, str], dict[int, float]], task: str, method: str, other: str
+) -> list[tuple[float, float]]:
+    """(``method``'s score, ``other``'s) on each seed of ``task`` both have, in seed order: a
+    grid part-way through compares methods on the same seeds only."""
+    ours, theirs = scores.get((task, method), {}), scores.get((task, other), {})
+    return [(ours[s], theirs[s]) for s in sorted(set(ours) & set(theirs))]
+
+
+def summarize(scores: dict[tuple[str, str], dict[int, float]]) -> list[dict[str, Any]]:
+    """One row per (task, method): seed mean and std of the normalised score, relative
+    improvement over the same family's Scratch, and the seeds it has.
+
+    The improvement compares the two on the seeds both have, so that a grid part-way through
+    does not set one method's seeds against other seeds of Scratch."""
+    rows = []
+    for (task, method), by_seed in sorted(scores.items()):
+        values = np.array(list(by_seed.values()))
+        pairs = paired(scores, task, method, SCRATCH[METHODS[method].family])
+        rel = None
+        if pairs and method not in SCRATCH.values():
+            ours, base = (float(x) for x in np.mean(pairs, axis=0))
+            rel = (ours - base) / base if base else None
+        rows.append(
+            {
+                "task": task,
+                "method": method,
+                "mean": float(values.mean()),
+                "std": float(values.std()),
+                "seeds": sorted(by_seed),
+                "relative_improvement": rel,
+            }
+        )
+    return rows
+
+
+def _ordered(names, order: Sequence[str]) -> list[str]:
+    """``names`` in ``order`` first (the paper's task order, METHODS' order), then the rest."""
+    names = set(names)
+    return [n for n in order if n in names] + sorted(names - set(order))
+
+
+def _table(rows: list[dict[str, Any]], methods: list[str]) -> list[str]:
+    tasks = _ordered((r["task"] for r in rows), PAPER_TASKS)
+    cell = {(r["task"], r["method"]): r for r in rows}
+    lines = ["| task | " + " | ".join(methods) + " |", "|---|" + "---:|" * len(methods)]
+    for task in tasks:
+        cells = []
+        for m in methods:
+            r = cell.get((task, m))
+            if r is None:
+                cells.append("-")
+                continue
+            rel = r["relative_improvement"]
+            extra = f" ({rel:+.0%})" if rel is not None else ""
+            n = f" [{len(r['seeds'])}]" if len(r["seeds"]) < len(GRID_SEEDS) else ""
+            spread = f" ± {r['std']:.3f}" if len(r["seeds"]) > 1 else ""  # none from one seed
+            cells.append(f"{r['mean']:.3f}{spread}{extra}{n}")
+        lines.append(f"| {task} | " + " | ".join(cells) + " |")
+    means = []
+    for m in methods:
+        values = [cell[(t, m)]["mean"] for t in tasks if (t, m) in cell]
+        means.append(f"{np.mean(values):.3f} ({len(values)})" if values else "-")
+    lines.append("| **mean (tasks)** | " + " | ".join(means) + " |")
+    return lines
+
+
+def report(out: Path) -> Path | None:
+    """Write ``paper_table.md``, ``paper_table.png`` and ``finetuning_curves.png`` from the
+    results under ``out``."""
+    scores = collect_results(out)
+    rows = summarize(scores)
+    if not rows:
+        return None
+    methods = _ordered((r["method"] for r in rows), list(METHODS))
+    lines = [
+        "# The comparison",
+        "",
+        "Normalised score (return / the catalog's expert score) of the last checkpoint over "
+        "50 fresh episodes: mean ± std over seeds (relative improvement over the family's "
+        "Scratch). [n]: only n seeds so far. Made by `smart-agents paper-table`.",
+    ]
+    for family, title in (("bc", "BC from 20 expert episodes"), ("rtg", "RTG from Sampled Replay")):
+        columns = [m for m in methods if METHODS[m].family == family]
+        if columns:
+            lines += ["", f"## {title}", "", *_table(rows, columns)]
+    lines.append("")
+    for method in methods:
+        rels = [r["relative_improvement"] for r in rows if r["method"] == method]
+        rels = [x for x in rels if x is not None]
+        if rels:
+            wins = sum(x > 0 for x in rels)
+            won, pairs = seed_wins(scores, method)
+            lines.append(
+                f"- {method}: beats Scratch on {wins} of {len(rels)} tasks (on {won} of {pairs} "
+                f"task-seed pairs), mean relative improvement {np.mean(rels):+.1%}"
+            )
+    lines += ["", "## Targets", "", *targets(rows, scores)]
+    lines += ["", "## Cells run", "", *coverage(scores, cell_minutes(out))]
+    path = out / "paper_table.md"
+    atomic_write_text(path, "\n".join(lines) + "\n")
+    plot_grid(rows, scores, out / "paper_table.png")
+    plot_curves(out, out / "finetuning_curves.png")
+    return path
+
+
+def cell_minutes(out: Path) -> dict[str, list[float]]:
+    """{method: minutes of each finished cell under ``out``}, training and evaluation: what
+    the cells still to run will cost on the machine that ran these."""
+    minutes: dict[str, list[float]] = {}
+    for path in sorted(out.glob(f"*/*/seed*/{RESULTS}")):
+        payload = json.loads(path.read_text())
+        train_s = payload.get("train_wall_time_s")
+        eval_s = payload["results"][payload["method"]].get("wall_time_s")
+        if train_s is not None and eval_s is not None:
+            minutes.setdefault(payload["method"], []).append((train_s + eval_s) / 60)
+    return minutes
+
+
+def seed_wins(scores: dict[tuple[str, str], dict[int, float]], method: str) -> tuple[int, int]:
+    """On how many (task, seed) pairs ``method`` scores above its family's Scratch, of the
+    pairs both have: how often it wins, beside by how much on average."""
+    scratch = SCRATCH[METHODS[method].family]
+    pairs = [p for task, m in scores if m == method for p in paired(scores, task, m, scratch)]
+    return sum(ours > base for ours, base in pairs), len(pairs)
+
+
+def coverage(
+    scores: dict[tuple[str, str], dict[int, float]], minutes: dict[str, list[float]] | None = None
+) -> list[str]:
+    """How much of the whole grid (every method, task and seed) has results, method by method,
+    and the median minutes a finished cell took: a partial table says what it rests on and
+    roughly what the rest will cost (a resumed cell counts only its last part)."""
+    minutes = minutes or {}
+    full = grid(PAPER_TASKS, list(METHODS), GRID_SEEDS)
+    lines = [
+        "| method | cells with results | of | minutes per cell (median) |",
+        "|---|---:|---:|---:|",
+    ]
+    total = 0
+    for method in METHODS:
+        cells = [run for run in full if run.method == method]
+        done = sum(run.seed in scores.get((run.task, method), {}) for run in cells)
+        took = f"{np.median(minutes[method]):.1f}" if minutes.get(method) else "-"
+        lines.append(f"| {method} | {done} | {len(cells)} | {took} |")
+        total += done
+    return [*lines, "", f"{total} of the grid's {len(full)} cells have results."]
+
+
+# The paper's claim at this machine's scale (the comparison issue): method -> (tasks it must
+# beat Scratch on, of the ten; mean relative improvement it must reach, or None).
+TARGETS = {"bc-smart-exploratory": (8, 0.20), "rtg-smart-exploratory": (7, None)}
+RANDOM_TO_EXPLORATORY = 0.9  # smart-random's mean normalised score / smart-exploratory's
+
+
+def targets(
+    rows: list[dict[str, Any]], scores: dict[tuple[str, str], dict[int, float]]
+) -> list[str]:
+    """Each target, what the results give, and whether it is met (on the tasks there so far;
+    smart-random against smart-exploratory on the task-seed pairs both have)."""
+    lines = []
+    for method, (wins_needed, rel_needed) in TARGETS.items():
+        rels = [r["relative_improvement"] for r in rows if r["method"] == method]
+        rels = [x for x in rels if x is not None]
+        if not rels:
+            continue
+        wins, mean_rel = sum(x > 0 for x in rels), float(np.mean(rels))
+        met = wins >= wins_needed * len(rels) / len(PAPER_TASKS) and (
+            rel_needed is None or mean_rel >= rel_needed
+        )
+        need = f"at least {wins_needed} of {len(PAPER_TASKS)}" + (
+            f", mean relative improvement >= {rel_needed:+.0%}" if rel_needed is not None else ""
+        )
+        lines.append(
+            f"- {method} beats Scratch on {wins} of {len(rels)} tasks, mean {mean_rel:+.1%} "
+            f"(target: {need}): **{'met' if met else 'missed'}**"
+        )
+    by_task = {
+        task: paired(scores, task, "bc-smart-random", "bc-smart-exploratory")
+        for task, method in scores
+        if method == "bc-smart-random"
+    }
+    pairs = [p for task_pairs in by_task.values() for p in task_pairs]
+    if pairs:
+        random_mean, explo_mean = np.mean(pairs, axis=0)
+        ratio = random_mean / explo_mean if explo_mean else np.nan
+        tasks = sum(bool(task_pairs) for task_pairs in by_task.values())
+        lines.append(
+            f"- bc-smart-random's mean normalised score is {ratio:.2f}x bc-smart-exploratory's "
+            f"on {tasks} tasks ({len(pairs)} task-seed pairs) (target: >= "
+            f"{RANDOM_TO_EXPLORATORY}x): **{'met' if ratio >= RANDOM_TO_EXPLORATORY else 'missed'}**"
+        )
+    if lines and len({r["task"] for r in rows}) < len(PAPER_TASKS):
+        lines.append("- (the grid is not complete: win counts are scaled to the tasks so far)")
+    fewest = min((len(r["seeds"]) for r in rows), default=len(GRID_SEEDS))
+    if lines and fewest < len(GRID_SEEDS):
+        lines.append(
+            f"- (some cells have only {fewest} of the {len(GRID_SEEDS)} seeds so far: the "
+            "targets are judged on the means of all of them)"
+        )
+    return lines
+
+
+def plot_grid(
+    rows: list[dict[str, Any]], scores: dict[tuple[str, str], dict[int, float]], path: Path
+) -> Path:
+    """Per-task bars of each method's seed mean, with every seed as a dot; one panel per family."""
+    from matplotlib.figure import Figure
+
+    families = [f for f in SCRATCH if any(METHODS[r["method"]].family == f for r in rows)]
+    tasks = _ordered((r["task"] for r in rows), PAPER_TASKS)
+    fig = Figure(figsize=(max(6.0, 1.1 * len(tasks)), 3.2 * len(families)), layout="constrained")
+    axes = fig.subplots(len(families), 1, squeeze=False)[:, 0]
+    for ax, family in zip(axes, families):
+        methods = _ordered(
+            (r["method"] for r in rows if METHODS[r["method"]].family == family), list(METHODS)
+        )
+        width = 0.8 / len(methods)
+        for j, method in enumerate(methods):
+            xs = np.arange(len(tasks)) + (j - (len(methods) - 1) / 2) * width
+            by_task = [list(scores.get((t, method), {}).values()) for t in tasks]
+            ax.bar(xs, [np.mean(v) if v else np.nan for v in by_task], width, label=method)
+            for x, seeds in zip(xs, by_task):
+                ax.scatter([x] * len(seeds), seeds, s=8, color="black", zorder=3)
+        ax.set_xticks(np.arange(len(tasks)), tasks, rotation=30, ha="right")
+        ax.set_ylabel("normalised score")
+        ax.set_title(family.upper(), fontsize=9)
+        ax.legend(fontsize=7, ncol=2)
+        ax.grid(axis="y", alpha=0.3)
+    fig.savefig(path, dpi=120)
+    return path
+
+
+def plot_curves(out: Path, path: Path) -> Path | None:
+    """Finetuning curves: each cell's validation loss (else its training loss) against the
+    step, one panel per task, one colour per method, one line per seed."""
+    from matplotlib.figure import Figure
+
+    curves: dict[str, list[tuple[str, list[float], list[float]]]] = {}
+    for file in sorted(out.glob(f"*/*/seed*/{RESULTS}")):
+        payload = json.loads(file.read_text())
+        curve = payload.get("curve") or {}
+        key = "val_loss" if curve.get("val_loss") else "loss"
+        if curve.get(key):
+            curves.setdefault(payload["task"], []).append(
+                (payload["method"], curve[f"{key}_step"], curve[key])
+            )
+    if not curves:
+        return None
+    tasks = _ordered(curves, PAPER_TASKS)
+    cols = min(5, len(tasks))
+    rows_n = -(-len(tasks) // cols)
+    fig = Figure(figsize=(3.0 * cols, 2.6 * rows_n), layout="constrained")
+    axes = fig.subplots(rows_n, cols, squeeze=False).ravel()
+    colours = {m: f"C{i}" for i, m in enumerate(METHODS)}
+    for ax, task in zip(axes, tasks):
+        seen = set()
+        for method, steps, values in curves[task]:
+            label = None if method in seen else method
+            seen.add(method)
+            ax.plot(steps, values, color=colours.get(method), lw=0.8, alpha=0.8, label=label)
+        ax.set_title(task, fontsize=9)
+        ax.set_yscale("log")
+        ax.set_xlabel("step", fontsize=8)
+        ax.tick_params(labelsize=7)
+    for ax in axes[len(tasks) :]:
+        ax.set_visible(False)
+    axes[0].set_ylabel("validation (else training) loss", fontsize=8)
+    axes[0].legend(fontsize=6)
+    fig.savefig(path, dpi=110)
+    return path
+
+
+CARD_SECTION = "## Downstream results (the comparison)"
+
+
+def update_model_cards(rows: list[dict[str, Any]], zoo: Path) -> list[Path]:
+    """Write (or rewrite) each pretrained zoo checkpoint's measured downstream results into its
+    model card: per task, the seed mean of every method that starts from it, beside Scratch."""
+    written = []
+    cell = {(r["task"], r["method"]): r for r in rows}
+    zoo_starts = [m.start for m in METHODS.values() if not m.scratch and m.start is not None]
+    for start in dict.fromkeys(s for s in zoo_starts if s not in GRID_STARTS):
+        card = zoo / start / "README.md"
+        methods = [n for n, m in METHODS.items() if m.start == start and not m.scratch]
+        columns = [c for m in methods for c in (SCRATCH[METHODS[m].family], m)]
+        columns = list(dict.fromkeys(c for c in columns if any(k[1] == c for k in cell)))
+        if not card.is_file() or not any(c in methods for c in columns):
+            continue
+        table = _table([r for r in rows if r["method"] in columns], columns)
+        section = [
+            CARD_SECTION,
+            "",
+            "Normalised score of the last checkpoint over 50 fresh episodes, mean ± std over seeds "
+            "(relative improvement over Scratch), from `smart-agents paper-table` "
+            "(`results/paper_table.md`):",
+            "",
+            *table,
+            "",
+        ]
+        text = card.read_text()
+        if CARD_SECTION in text:  # replace the old section, up to the next one
+            head, rest = text.split(CARD_SECTION, 1)
+            tail = rest[rest.index("\n## ") + 1 :] if "\n## " in rest else ""
+            text = head.rstrip("\n") + "\n\n" + "\n".join(section) + ("\n" + tail if tail else "")
+        else:
+            text = text.rstrip("\n") + "\n\n" + "\n".join(section)
+        atomic_write_text(card, text)
+        written.append(card)
+    return written
