@@ -13,8 +13,9 @@ tasks' demonstrations, with 10% of their episodes held out:
 
 ``--family bc`` (the default) searches every knob on the expert demonstrations from a base
 recipe; ``--family rtg`` checks the grid's recipe (``smart_agents.comparison.Recipe``, BC's
-result) on Sampled Replay with the RTG starts, searching only the knobs of ``RTG_SEARCH``: the
-grid has one recipe, which should serve both families. ``keep`` (the weights a run ends with:
+result) on Sampled Replay with the RTG starts, searching only the knobs of ``RTG_SEARCH``
+(``keep``, and ``rtg_layers``, which only RTG has): the grid has one recipe, which should serve
+both families. ``keep`` (the weights a run ends with:
 its lowest validation loss's or its last step's) is chosen after training, so its candidates
 share one run.
 
@@ -25,7 +26,7 @@ Writes ``tuning.json`` (every candidate's figures) and ``tuning.md`` (the table 
 recipe) in ``--out``, ``tuning-rtg.*`` for ``--family rtg``.
 
     python examples/tune_recipe.py                       # walker-walk, the default search
-    python examples/tune_recipe.py --family rtg          # the RTG check of the grid's recipe
+    python examples/tune_recipe.py --family rtg --tasks walker-walk cheetah-run  # RTG's knobs
     python examples/tune_recipe.py --tasks walker-walk cartpole-balance --episodes 10
 """
 
@@ -44,6 +45,7 @@ from smart_agents.comparison import METHODS, GridConfig, Recipe, Run, learn, tra
 from smart_agents.evaluate import evaluate
 from smart_agents.files import atomic_write_json, atomic_write_text, exclusive_lock
 
+DEFAULT_TASKS = ["walker-walk"]
 TUNING_EVAL_SEED = 200_000  # held-aside episodes: never the grid's (100000 + i)
 # The search was first run keeping each run's lowest validation loss's weights; keep comes last.
 BASE = Recipe(
@@ -58,7 +60,9 @@ SEARCH = {  # knob: values, in the order they are searched
     "keep": ["best-val", "last"],  # every KEEP value, the base's first
 }
 AFTER_TRAINING = ("keep",)  # knobs that only pick which of a run's weights are scored
-RTG_SEARCH = ("keep",)  # BC's recipe otherwise: one RTG run per start and task
+# RTG: BC's recipe otherwise, and the RTG head's depth (1: the paper's, where the return only
+# offsets the action; 2: a hidden layer, so the return can change the action state by state).
+RTG_SEARCH = {"rtg_layers": [1, 2], "keep": SEARCH["keep"]}
 STARTS = {
     "bc": ("bc-scratch", "bc-smart-exploratory"),
     "rtg": ("rtg-scratch", "rtg-smart-exploratory"),
@@ -67,7 +71,7 @@ STARTS = {
 
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--tasks", nargs="+", default=["walker-walk"])
+    p.add_argument("--tasks", nargs="+", default=DEFAULT_TASKS)
     p.add_argument("--family", choices=sorted(STARTS), default="bc")
     p.add_argument("--episodes", type=int, default=BASE.episodes, help="held-aside episodes")
     p.add_argument("--seed", type=int, default=0)
@@ -77,8 +81,15 @@ def parse_args(argv=None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
+def knobs_of(run: Run) -> list[str]:
+    """The knobs a cell's candidate is named by: BC's, and for an RTG cell RTG's too."""
+    if METHODS[run.method].family == "rtg":
+        return [*SEARCH, *(k for k in RTG_SEARCH if k not in SEARCH)]
+    return list(SEARCH)
+
+
 def candidate_path(run: Run, recipe: Recipe, cfg: GridConfig) -> Path:
-    key = _key(run, recipe, SEARCH)
+    key = _key(run, recipe, knobs_of(run))
     return cfg.out / "candidates" / run.task / run.method / f"{key}.json"
 
 
@@ -95,7 +106,7 @@ def score(run: Run, recipe: Recipe, cfg: GridConfig, episodes: int) -> dict:
         return json.loads(path.read_text())
     t0 = time.perf_counter()
     # Candidates that differ only in ``keep`` share one run: it resumes finished, trains nothing.
-    training = [k for k in SEARCH if k not in AFTER_TRAINING]
+    training = [k for k in knobs_of(run) if k not in AFTER_TRAINING]
     runs = dataclasses.replace(cfg, runs=cfg.runs / _key(run, recipe, training))
     last = learn(run, recipe, runs)
     policy = load_any_policy(str(last), task=run.task)
@@ -104,7 +115,7 @@ def score(run: Run, recipe: Recipe, cfg: GridConfig, episodes: int) -> dict:
     row = {
         "task": run.task,
         "method": run.method,
-        "recipe": {k: getattr(recipe, k) for k in SEARCH},
+        "recipe": {k: getattr(recipe, k) for k in knobs_of(run)},
         "held_aside_score": result.normalized_score,
         "held_aside_return": result.mean,
         "best_val_loss": min(curve["val_loss"]) if curve.get("val_loss") else None,
@@ -142,7 +153,7 @@ def main(argv=None) -> Recipe:
         recipe, knobs, name = dataclasses.replace(BASE, episodes=args.episodes), SEARCH, "tuning"
     else:  # the grid's recipe (BC's search chose it), RTG's knobs only
         recipe = Recipe(episodes=args.episodes)
-        knobs, name = {k: SEARCH[k] for k in RTG_SEARCH}, f"tuning-{args.family}"
+        knobs, name = RTG_SEARCH, f"tuning-{args.family}"
     starts = STARTS[args.family]
     rows, lines = [], []
     for knob, values in knobs.items():
@@ -154,12 +165,15 @@ def main(argv=None) -> Recipe:
             rows += found
             means[value] = float(np.mean([r["held_aside_score"] for r in found]))
             vals = [r["best_val_loss"] for r in found if r["best_val_loss"] is not None]
-            per_start = ", ".join(f"{r['method']} {r['held_aside_score']:.3f}" for r in found)
+            where = (lambda r: f"{r['task']} ") if len(args.tasks) > 1 else (lambda r: "")
+            per_start = ", ".join(
+                f"{where(r)}{r['method']} {r['held_aside_score']:.3f}" for r in found
+            )
             val = f"{np.mean(vals):.4f}" if vals else "-"
             lines.append(f"| {knob} | {value} | {means[value]:.3f} | {per_start} | {val} |")
             print(lines[-1], flush=True)
         recipe = dataclasses.replace(recipe, **{knob: max(means, key=means.get)})
-    chosen = {k: getattr(recipe, k) for k in SEARCH}
+    chosen = {k: getattr(recipe, k) for k in knobs_of(Run(args.tasks[0], starts[0], args.seed))}
     atomic_write_json(Path(args.out) / f"{name}.json", {"chosen": chosen, "candidates": rows})
     data = {"bc": "demonstrations", "rtg": "Sampled Replay episodes"}[args.family]
     text = "\n".join(
@@ -172,7 +186,8 @@ def main(argv=None) -> Recipe:
             "those of its lowest validation loss on them (`best-val`) or of its last step. "
             "Scratch has no pretrained body, so its candidates that differ only in "
             "`body_lr_scale` are one run. Made by "
-            f"`python examples/tune_recipe.py --family {args.family}`.",
+            f"`python examples/tune_recipe.py --family {args.family}"
+            + (f" --tasks {' '.join(args.tasks)}`." if args.tasks != DEFAULT_TASKS else "`."),
             "",
             "| knob | value | mean held-aside score | per start | mean best validation loss |",
             "|---|---:|---:|---|---:|",

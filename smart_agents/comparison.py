@@ -144,12 +144,19 @@ class Recipe:
     early_stop_patience: int = 0
     # The weights a cell ends with (KEEP): its last step's, or its lowest validation loss's.
     keep: str = "last"
+    # RTG only (its family in the metadata): the head's Linear layers; 1 is the paper's, 2 was
+    # chosen on held-aside episodes (results/recipe/tuning-rtg.md).
+    rtg_layers: int = field(default=2, metadata={"family": "rtg"})
     episodes: int = 50
     overrides: dict[str, Any] = field(default_factory=dict)  # more TrainConfig fields
 
     def __post_init__(self) -> None:
         if self.keep not in KEEP:
             raise ValueError(f"Recipe.keep must be one of {KEEP}, got {self.keep!r}")
+
+
+# Recipe knobs newer than the grid's first cells, with the value the cells made before had.
+RECIPE_ADDED: dict[str, Any] = {"rtg_layers": 1}
 
 
 def _recipe_fields() -> list[dataclasses.Field]:
@@ -361,6 +368,7 @@ def learn(run: Run, recipe: Recipe, grid_cfg: GridConfig, method: Method | None 
         eval_episodes=0,  # the score is the last checkpoint's: nothing is picked on returns
         body_lr_scale=recipe.body_lr_scale,
         augment_shift=recipe.augment_shift,
+        rtg_layers=recipe.rtg_layers,
         train=train,
     )
     return finetune(cfg, resume=True).last
@@ -637,14 +645,24 @@ def check_recipe(runs: Sequence[Run], recipe: Recipe, out: Path) -> None:
         done = run.folder(out) / RESULTS
         if not done.is_file():
             continue
-        made = json.loads(done.read_text()).get("recipe", {})
-        differ = sorted(k for k in asked if made.get(k) != asked[k])
+        made = {**RECIPE_ADDED, **json.loads(done.read_text()).get("recipe", {})}
+        # A knob of another family's (Recipe field metadata) does not change the cell.
+        differ = sorted(
+            k
+            for k in asked
+            if _recipe_family(k) in (None, METHODS[run.method].family) and made.get(k) != asked[k]
+        )
         if differ:
             changes = ", ".join(f"{k} {made.get(k)!r} -> {asked[k]!r}" for k in differ)
             raise ValueError(
                 f"{done} was made with another recipe ({changes}); a grid is one recipe: "
                 "pass the recipe it was made with, or another --out"
             )
+
+
+def _recipe_family(name: str) -> str | None:
+    """The one family a :class:`Recipe` field applies to, or None for every family."""
+    return {f.name: f.metadata.get("family") for f in dataclasses.fields(Recipe)}.get(name)
 
 
 def zoo_policy_name(task: str) -> str:

@@ -70,6 +70,7 @@ class FinetuneConfig:
     eval_envs: int | None = None  # None: evaluate()'s default (many envs in this process)
     eval_seed: int = EVAL_SEED
     target_return: float | None = None  # RTG: default the task's expert score
+    rtg_layers: int = 1  # RTG: a new head's Linear layers (ControlTransformerConfig.rtg_layers)
     # The recipe's knobs (the same for Scratch and pretrained starts): the pretrained body's
     # learning rate as a fraction of the new head's, and random-shift augmentation in pixels.
     body_lr_scale: float = 1.0
@@ -140,6 +141,7 @@ def build_model(
             max_timestep=episode_length,
             policy_head=cfg.method,
             rtg_scale=rtg_scale,
+            rtg_layers=cfg.rtg_layers,
         )
         torch.manual_seed(cfg.train.seed)
         return ControlTransformer(model_cfg), layout, init, None
@@ -163,7 +165,14 @@ def build_model(
     # a kept RTG head keeps the return scale it learnt with.
     keeps_head = not reinit and pretrained_cfg.policy_head == cfg.method
     if not keeps_head:
-        pretrained_cfg = dataclasses.replace(pretrained_cfg, rtg_scale=rtg_scale)
+        pretrained_cfg = dataclasses.replace(
+            pretrained_cfg, rtg_scale=rtg_scale, rtg_layers=cfg.rtg_layers
+        )
+    elif cfg.method == "rtg" and pretrained_cfg.rtg_layers != cfg.rtg_layers:
+        raise ValueError(
+            f"{cfg.checkpoint} has an RTG head of {pretrained_cfg.rtg_layers} layer(s), which "
+            f"finetuning keeps: rtg_layers={cfg.rtg_layers} would need a new one"
+        )
     torch.manual_seed(cfg.train.seed)
     model = ControlTransformer(dataclasses.replace(pretrained_cfg, policy_head=cfg.method))
     if state is not None:
@@ -312,6 +321,12 @@ def add_finetune(subparsers) -> None:
     p.add_argument("--auxiliary", action="store_true", help="add SMART's pretraining terms")
     add_eval_arguments(p, FinetuneConfig.eval_episodes)
     p.add_argument("--target-return", type=float, default=None, help="RTG (default: expert score)")
+    p.add_argument(
+        "--rtg-layers",
+        type=int,
+        default=FinetuneConfig.rtg_layers,
+        help="RTG: Linear layers of a new head (1, the paper's: the return only offsets the action)",
+    )
     add_recipe_arguments(p)
     add_train_arguments(p, TrainConfig(epochs=DOWNSTREAM_EPOCHS))
     p.set_defaults(func=run_finetune)
@@ -362,6 +377,7 @@ def run_finetune(args) -> int:
         augment_shift=args.augment_shift,
         eval_seed=args.eval_seed,
         target_return=args.target_return,
+        rtg_layers=args.rtg_layers,
         train=train_config_from_args(args),
     )
     try:

@@ -93,11 +93,23 @@ class ControlTransformerConfig:
     mask_token: str = "constant"  # "constant": the paper's fixed -1 vector; "learned": a parameter
     policy_head: str | None = None  # None (pretraining), "bc" or "rtg"
     rtg_scale: float = 1000.0  # return-to-go is divided by this before its Tanh embedding
+    # Linear layers of the RTG head (the official code's rtg_layers). 1, the paper's, makes the
+    # return a state-independent offset of the action; more put ReLU and RTG_HIDDEN units
+    # between them, so the return can change the action differently in each state.
+    rtg_layers: int = 1
     reward_head: bool = False  # reward prediction, for the reward-based pretraining ablation
     masked_state_head: bool = False  # for the appendix's "+ masked state prediction" variant
 
     def __post_init__(self) -> None:
-        for name in ("d_model", "n_layer", "n_head", "context_len", "in_channels", "action_dim"):
+        for name in (
+            "d_model",
+            "n_layer",
+            "n_head",
+            "context_len",
+            "in_channels",
+            "action_dim",
+            "rtg_layers",
+        ):
             if getattr(self, name) < 1:
                 raise ValueError(
                     f"ControlTransformerConfig.{name} must be >= 1, got {getattr(self, name)}"
@@ -132,7 +144,8 @@ class ControlTransformerConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> ControlTransformerConfig:
-        return dataclass_from_dict(cls, d)
+        # Fields added after checkpoints were first written take the value those had.
+        return dataclass_from_dict(cls, {**ADDED_FIELDS, **d} if isinstance(d, dict) else d)
 
     @classmethod
     def preset(cls, name: str, **overrides: typing.Any) -> ControlTransformerConfig:
@@ -148,6 +161,12 @@ class ControlTransformerConfig:
         if unknown:
             raise ValueError(f"ControlTransformerConfig: unknown field(s) {unknown}")
         return cls(**{**presets[name], **overrides})
+
+
+# Config fields newer than the first checkpoints, with the value that every checkpoint written
+# without them was made with.
+ADDED_FIELDS: dict[str, typing.Any] = {"rtg_layers": 1}
+RTG_HIDDEN = 512  # the width of the RTG head's hidden layers (the official code's build_mlp)
 
 
 # --------------------------------------------------------------------------------------------
@@ -347,7 +366,8 @@ class ControlTransformer(nn.Module):
     Pretraining heads: ``forward_head`` Linear(2d -> d) on [h(o_t); h(a_t)], ``inverse_head``
     Linear(2d -> A) on [h(o_t); h(o_{t+1})], ``masked_control_head`` Linear(d -> A) at a masked
     action token. Policy heads (``cfg.policy_head``): ``bc_head`` Linear(d -> A) on h(o_t), or
-    ``rtg_head`` Linear(2d -> A) on [h(o_t); Tanh(Linear(rtg_t / rtg_scale))]. Optional
+    ``rtg_head`` Linear(2d -> A) (:func:`rtg_head`: an MLP with ``cfg.rtg_layers`` > 1) on
+    [h(o_t); Tanh(Linear(rtg_t / rtg_scale))]. Optional
     ``reward_head`` Linear(2d -> 1) on [h(o_t); h(a_t)] and ``masked_state_head`` Linear(d -> d).
     """
 
@@ -369,7 +389,7 @@ class ControlTransformer(nn.Module):
         self.bc_head = nn.Linear(d, A) if cfg.policy_head == "bc" else None
         if cfg.policy_head == "rtg":
             self.rtg_embedding = nn.Sequential(nn.Linear(1, d), nn.Tanh())
-            self.rtg_head = nn.Linear(2 * d, A)
+            self.rtg_head = rtg_head(2 * d, A, cfg.rtg_layers)
         else:
             self.rtg_embedding = self.rtg_head = None
         self.reward_head = nn.Linear(2 * d, 1) if cfg.reward_head else None
@@ -527,7 +547,7 @@ class ControlTransformer(nn.Module):
         if self.bc_head is not None:
             new["bc_head"] = nn.Linear(d, new_action_dim)
         if self.rtg_head is not None:
-            new["rtg_head"] = nn.Linear(2 * d, new_action_dim)
+            new["rtg_head"] = rtg_head(2 * d, new_action_dim, self.config.rtg_layers)
         for name, module in new.items():
             module.apply(_init_weights)
             setattr(self, name, module.to(device=ref.device, dtype=ref.dtype))
@@ -541,6 +561,16 @@ class ControlTransformer(nn.Module):
             raise ValueError(
                 f"window length must be in [1, {self.config.context_len}] (context_len), got {L}"
             )
+
+
+def rtg_head(d_in: int, action_dim: int, layers: int) -> nn.Module:
+    """The RTG policy head: one Linear (the paper's), or ``layers`` Linears with ReLU between
+    them, RTG_HIDDEN wide, as the official code builds it for ``rtg_layers`` > 1."""
+    if layers == 1:
+        return nn.Linear(d_in, action_dim)
+    sizes = [d_in] + [RTG_HIDDEN] * (layers - 1)
+    hidden = [m for a, b in zip(sizes, sizes[1:]) for m in (nn.Linear(a, b), nn.ReLU())]
+    return nn.Sequential(*hidden, nn.Linear(RTG_HIDDEN, action_dim))
 
 
 def _init_weights(module: nn.Module) -> None:

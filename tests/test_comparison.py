@@ -225,12 +225,29 @@ def test_rtg_cells_finetune_a_return_conditioned_head_on_sampled_replay(tmp_path
         # The recipe keeps the last step's weights, whatever the validation loss did.
         assert payload["recipe"]["keep"] == "last" == Recipe().keep
         assert policy.meta.training["weights_from_step"] == 2
+        assert policy.model.config.rtg_layers == recipe.rtg_layers
     table = report(cfg.out).read_text()
     assert "## RTG from Sampled Replay" in table and "| rtg-scratch | 1 | 30 |" in table
     with pytest.raises(ValueError, match=r"another recipe \(keep 'last' -> 'best-val'\)"):
         run_grid(runs, dataclasses.replace(recipe, keep="best-val"), cfg)
     with pytest.raises(ValueError, match="Recipe.keep must be one of"):
         Recipe(keep="first")
+
+
+def test_a_recipe_knob_of_one_family_does_not_change_the_others_cells(tmp_path):
+    """Cells finished before ``rtg_layers`` existed were made with its default; changing it
+    changes the RTG cells only."""
+    from smart_agents.comparison import check_recipe
+
+    runs = [Run("walker-walk", "bc-scratch", 0), Run("walker-walk", "rtg-scratch", 0)]
+    old = {k: v for k, v in dataclasses.asdict(Recipe()).items() if k != "rtg_layers"}
+    for run in runs:
+        run.folder(tmp_path).mkdir(parents=True)
+        run.folder(tmp_path).joinpath(RESULTS).write_text(json.dumps({"recipe": old}))
+    check_recipe(runs, Recipe(rtg_layers=1), tmp_path)
+    check_recipe(runs[:1], Recipe(rtg_layers=2), tmp_path)
+    with pytest.raises(ValueError, match=r"rtg-scratch.*another recipe \(rtg_layers 1 -> 2\)"):
+        check_recipe(runs, Recipe(rtg_layers=2), tmp_path)
 
 
 def test_a_cell_whose_inputs_are_not_made_yet_waits_and_the_rest_run(tmp_path, capsys, monkeypatch):

@@ -319,11 +319,17 @@ def test_rtg_finetuning_keeps_the_rtg_head_a_reward_based_checkpoint_pretrained(
     )
     kept = ("rtg_head.weight", "rtg_head.bias", "rtg_embedding.0.weight", "reward_head.weight")
 
-    def start(task, method):
+    def start(task, method, **knobs):
         data = tmp_path / f"{task}-{method}"
-        write_synthetic(data, task, [40], size=SIZE)
+        if not data.is_dir():
+            write_synthetic(data, task, [40], size=SIZE)
         ft = FinetuneConfig(
-            task=task, dataset=str(data), checkpoint=str(folder), method=method, train=_train(data)
+            task=task,
+            dataset=str(data),
+            checkpoint=str(folder),
+            method=method,
+            train=_train(data),
+            **knobs,
         )
         return build_model(ft, render, 250)[0].state_dict()
 
@@ -332,8 +338,12 @@ def test_rtg_finetuning_keeps_the_rtg_head_a_reward_based_checkpoint_pretrained(
         assert torch.equal(rtg[name], pre.state_dict()[name]), name
     bc = start("cartpole-balance", "bc")  # another head starts fresh
     assert "rtg_head.weight" not in bc and "bc_head.weight" in bc
+    with pytest.raises(ValueError, match="RTG head of 1 layer"):  # a kept head keeps its shape
+        start("cartpole-balance", "rtg", rtg_layers=2)
     unseen = start("finger-spin", "rtg")  # a new action space: fresh policy head and embedding
     assert unseen["rtg_head.weight"].shape[0] == 2
+    deeper = start("finger-spin", "rtg", rtg_layers=2)  # a new head can be deeper
+    assert deeper["rtg_head.2.weight"].shape[0] == 2 and "rtg_head.weight" not in deeper
     assert not torch.equal(
         unseen["rtg_embedding.0.weight"], pre.state_dict()["rtg_embedding.0.weight"]
     )

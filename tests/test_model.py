@@ -133,6 +133,7 @@ def test_config_json_round_trip():
         ({"policy_head": "ppo"}, r"policy_head must be one of"),
         ({"n_head": 3}, r"divisible"),
         ({"image_size": 32}, r"too small"),
+        ({"rtg_layers": 0}, r"rtg_layers must be >= 1"),
     ],
 )
 def test_config_validation_errors(change, match):
@@ -149,6 +150,12 @@ def test_config_missing_field_and_int_as_float():
     d = {**ControlTransformerConfig().to_dict(), "rtg_scale": 500, "dropout": 0}
     cfg = ControlTransformerConfig.from_dict(d)
     assert cfg.rtg_scale == 500.0 and isinstance(cfg.rtg_scale, float)
+
+
+def test_a_config_written_before_a_field_existed_loads_with_the_value_it_was_made_with():
+    d = ControlTransformerConfig(policy_head="rtg").to_dict()
+    del d["rtg_layers"]  # checkpoints from before the RTG head could be deeper
+    assert ControlTransformerConfig.from_dict(d).rtg_layers == 1
 
 
 def test_preset_errors():
@@ -229,6 +236,23 @@ def test_rtg_is_scaled_before_tanh():
     assert not torch.allclose(lo, hi)
     with pytest.raises(ValueError, match="rtg"):
         model(obs, actions, ts)
+
+
+def test_only_a_deeper_rtg_head_lets_the_return_act_differently_in_each_state():
+    """The paper's one-Linear head adds the same action change for a return to every state; a
+    head with a hidden layer does not, which is what conditioning on the return needs."""
+    for layers, state_dependent in ((1, False), (2, True)):
+        model = tiny(policy_head="rtg", rtg_layers=layers).eval()
+        obs, actions, ts = window(model)
+        lo = model(obs, actions, ts, torch.full(actions.shape[:2], 100.0))
+        hi = model(obs, actions, ts, torch.full(actions.shape[:2], 900.0))
+        change = (hi - lo).flatten(0, 1)  # (states, A): what the return does in each state
+        same_everywhere = torch.allclose(change, change[:1].expand_as(change), atol=1e-6)
+        assert same_everywhere != state_dependent, layers
+    deep = tiny(policy_head="rtg", rtg_layers=3)
+    assert sum(isinstance(m, torch.nn.Linear) for m in deep.rtg_head.modules()) == 3
+    deep.reinit_action_space(2)
+    assert deep.rtg_head[-1].out_features == 2 and len(deep.rtg_head) == 5
 
 
 def test_short_windows_match_the_prefix_of_a_full_window():
