@@ -81,15 +81,15 @@ def parse_args(argv=None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-def knobs_of(run: Run) -> list[str]:
-    """The knobs a cell's candidate is named by: BC's, and for an RTG cell RTG's too."""
-    if METHODS[run.method].family == "rtg":
+def knobs_of(family: str) -> list[str]:
+    """The knobs a family's candidates are named by: BC's, and for RTG RTG's too."""
+    if family == "rtg":
         return [*SEARCH, *(k for k in RTG_SEARCH if k not in SEARCH)]
     return list(SEARCH)
 
 
 def candidate_path(run: Run, recipe: Recipe, cfg: GridConfig) -> Path:
-    key = _key(run, recipe, knobs_of(run))
+    key = _key(run, recipe, knobs_of(METHODS[run.method].family))
     return cfg.out / "candidates" / run.task / run.method / f"{key}.json"
 
 
@@ -106,7 +106,7 @@ def score(run: Run, recipe: Recipe, cfg: GridConfig, episodes: int) -> dict:
         return json.loads(path.read_text())
     t0 = time.perf_counter()
     # Candidates that differ only in ``keep`` share one run: it resumes finished, trains nothing.
-    training = [k for k in knobs_of(run) if k not in AFTER_TRAINING]
+    training = [k for k in knobs_of(METHODS[run.method].family) if k not in AFTER_TRAINING]
     runs = dataclasses.replace(cfg, runs=cfg.runs / _key(run, recipe, training))
     last = learn(run, recipe, runs)
     policy = load_any_policy(str(last), task=run.task)
@@ -115,7 +115,7 @@ def score(run: Run, recipe: Recipe, cfg: GridConfig, episodes: int) -> dict:
     row = {
         "task": run.task,
         "method": run.method,
-        "recipe": {k: getattr(recipe, k) for k in knobs_of(run)},
+        "recipe": {k: getattr(recipe, k) for k in knobs_of(METHODS[run.method].family)},
         "held_aside_score": result.normalized_score,
         "held_aside_return": result.mean,
         "best_val_loss": min(curve["val_loss"]) if curve.get("val_loss") else None,
@@ -173,7 +173,7 @@ def main(argv=None) -> Recipe:
             lines.append(f"| {knob} | {value} | {means[value]:.3f} | {per_start} | {val} |")
             print(lines[-1], flush=True)
         recipe = dataclasses.replace(recipe, **{knob: max(means, key=means.get)})
-    chosen = {k: getattr(recipe, k) for k in knobs_of(Run(args.tasks[0], starts[0], args.seed))}
+    chosen = {k: getattr(recipe, k) for k in knobs_of(args.family)}
     atomic_write_json(Path(args.out) / f"{name}.json", {"chosen": chosen, "candidates": rows})
     data = {"bc": "demonstrations", "rtg": "Sampled Replay episodes"}[args.family]
     text = "\n".join(

@@ -155,6 +155,8 @@ class Recipe:
             raise ValueError(f"Recipe.keep must be one of {KEEP}, got {self.keep!r}")
 
 
+# The one family a Recipe field applies to (its metadata), or None for every family.
+RECIPE_FAMILY = {f.name: f.metadata.get("family") for f in dataclasses.fields(Recipe)}
 # Recipe knobs newer than the grid's first cells, with the value the cells made before had.
 RECIPE_ADDED: dict[str, Any] = {"rtg_layers": 1}
 
@@ -650,7 +652,8 @@ def check_recipe(runs: Sequence[Run], recipe: Recipe, out: Path) -> None:
         differ = sorted(
             k
             for k in asked
-            if _recipe_family(k) in (None, METHODS[run.method].family) and made.get(k) != asked[k]
+            if RECIPE_FAMILY.get(k) in (None, METHODS[run.method].family)
+            and made.get(k) != asked[k]
         )
         if differ:
             changes = ", ".join(f"{k} {made.get(k)!r} -> {asked[k]!r}" for k in differ)
@@ -658,11 +661,6 @@ def check_recipe(runs: Sequence[Run], recipe: Recipe, out: Path) -> None:
                 f"{done} was made with another recipe ({changes}); a grid is one recipe: "
                 "pass the recipe it was made with, or another --out"
             )
-
-
-def _recipe_family(name: str) -> str | None:
-    """The one family a :class:`Recipe` field applies to, or None for every family."""
-    return {f.name: f.metadata.get("family") for f in dataclasses.fields(Recipe)}.get(name)
 
 
 def zoo_policy_name(task: str) -> str:
