@@ -39,7 +39,6 @@ the command and the wall time); ``zoo/data/README.md`` tabulates them.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import shutil
 import time
@@ -52,7 +51,7 @@ from smart_agents.comparison import BASELINE_TASKS
 from smart_agents.data import CollectConfig, collect, derive_dataset, layout, open_dataset
 from smart_agents.data.experts import default_expert_dir, train_expert
 from smart_agents.data.render import render_dataset
-from smart_agents.files import atomic_write_json, atomic_write_text
+from smart_agents.files import atomic_write_json, atomic_write_text, sha256_file
 from smart_agents.pretrain import RECIPE_BATCH, RECIPE_PRESET, RECIPE_STEPS, pretrain, recipe_config
 from smart_agents.resources import zoo_dir
 
@@ -110,7 +109,7 @@ def data_card(kind: str, path: Path, command: str, wall_s: float | None) -> dict
         "rendered": ds.rendered,
         "render": ds.render,
         "behavior": ds.meta["behavior"],
-        "meta_sha256": hashlib.sha256((ds.path / "meta.json").read_bytes()).hexdigest(),
+        "meta_sha256": sha256_file(ds.path / "meta.json"),
         "command": command,
         "wall_time_s": None if wall_s is None else round(wall_s, 1),
     }

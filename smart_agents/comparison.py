@@ -45,7 +45,7 @@ from typing import Any
 from smart_agents.catalog import PAPER_PRETRAIN_TASKS, PAPER_TASKS, get_task
 from smart_agents.checkpoint import CONFIG_NAME, read_config_json
 from smart_agents.data import layout
-from smart_agents.files import exclusive_lock, replace_dir
+from smart_agents.files import exclusive_lock, replace_dir, sha256_file
 
 RESULTS = "results.json"
 LOG = "log.txt"  # a side-by-side cell's output (run_side_by_side), in its training folder
@@ -401,19 +401,30 @@ def run_one(
         recipe=dataclasses.asdict(recipe),
         start=None if method.learner == "sac" else method.start,
         checkpoint=str(last),
+        # Which data it learned from: datasets re-made on another CPU can differ in their floats.
+        dataset_sha256=sha256_file(
+            layout.downstream(grid_cfg.data, method.family, run.task) / "meta.json"
+        ),
+        # bf16 where the CPU computes it natively, else fp32: machines differ.
+        precision=training_record(last).get("precision"),
         train_wall_time_s=round(train_s, 1),
         curve=train_curve(last.parent),
     )
     return json.loads((folder / RESULTS).read_text())
 
 
+def training_record(checkpoint: Path) -> dict[str, Any]:
+    """The ``training`` record of a checkpoint's ``config.json`` ({} if it has none)."""
+    if not (checkpoint / CONFIG_NAME).is_file():
+        return {}
+    # Every learner's config.json has this record, whatever its format, so read the raw dict.
+    return read_config_json(checkpoint)[0].get("training", {})
+
+
 def training_seconds(checkpoint: Path) -> float | None:
     """The seconds a checkpoint's trainer trained, over every process that resumed it (None if
     its ``config.json`` does not say): what a cell cost, however often it was resumed."""
-    if not (checkpoint / CONFIG_NAME).is_file():
-        return None
-    # Every learner's config.json has this field, whatever its format, so read the raw dict.
-    return read_config_json(checkpoint)[0].get("training", {}).get("wall_time_s")
+    return training_record(checkpoint).get("wall_time_s")
 
 
 def run_side_by_side(
@@ -500,6 +511,7 @@ def _worker_setup(threads: int, log: Path, stdout: bool) -> None:
 
     import torch
 
+    _end_with_parent()
     torch.set_num_threads(threads)
     log.parent.mkdir(parents=True, exist_ok=True)
     f = open(log, "a", buffering=1)  # noqa: SIM115 (open for the process's life)
@@ -510,6 +522,24 @@ def _worker_setup(threads: int, log: Path, stdout: bool) -> None:
         sys.stdout = f
     else:  # its lines reach the parent's terminal or log as they are printed
         sys.stdout.reconfigure(line_buffering=True)
+
+
+def _end_with_parent() -> None:
+    """Have the kernel send this worker SIGTERM when its parent dies (Linux), as the trainer
+    handles it: it saves its state and stops. A grid whose process is killed would otherwise
+    leave its workers training on, unseen, beside the next run of the same command."""
+    import ctypes
+    import multiprocessing
+    import os
+    import signal
+    import sys
+
+    if sys.platform.startswith("linux"):
+        PR_SET_PDEATHSIG = 1  # from <sys/prctl.h>
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+        parent = multiprocessing.parent_process()
+        if parent is not None and os.getppid() != parent.pid:  # it died before the call
+            os.kill(os.getpid(), signal.SIGTERM)
 
 
 def _logged_step(folder: Path) -> int:

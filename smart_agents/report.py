@@ -10,6 +10,7 @@ like; the issue's targets, judged on what is there so far.
 from __future__ import annotations
 
 import json
+from collections import Counter
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -19,6 +20,7 @@ import numpy as np
 from smart_agents.catalog import PAPER_TASKS
 from smart_agents.comparison import GRID_SEEDS, GRID_STARTS, METHODS, RESULTS, SCRATCH, grid
 from smart_agents.files import atomic_write_text
+from smart_agents.resources import zoo_dir
 
 
 def collect_results(out: Path) -> dict[tuple[str, str], dict[int, float]]:
@@ -100,9 +102,9 @@ def _table(rows: list[dict[str, Any]], methods: list[str]) -> list[str]:
     return lines
 
 
-def report(out: Path) -> Path | None:
+def report(out: Path, cards: Path | None = None) -> Path | None:
     """Write ``paper_table.md``, ``paper_table.png`` and ``finetuning_curves.png`` from the
-    results under ``out``."""
+    results under ``out``; ``cards``: the data cards (default: the zoo's)."""
     scores = collect_results(out)
     rows = summarize(scores)
     if not rows:
@@ -132,6 +134,15 @@ def report(out: Path) -> Path | None:
             )
     lines += ["", "## Targets", "", *targets(rows, scores)]
     lines += ["", "## Cells run", "", *coverage(scores, cell_minutes(out))]
+    lines += [
+        "",
+        "## Data",
+        "",
+        "Each cell records the sha256 of its dataset's meta.json; the data cards in "
+        "zoo/data/cards record the one they were made with.",
+        "",
+        *data_versions(out, cards if cards is not None else zoo_dir() / "data" / "cards"),
+    ]
     path = out / "paper_table.md"
     atomic_write_text(path, "\n".join(lines) + "\n")
     plot_grid(rows, scores, out / "paper_table.png")
@@ -180,6 +191,47 @@ def coverage(
         lines.append(f"| {method} | {done} | {len(cells)} | {took} |")
         total += done
     return [*lines, "", f"{total} of the grid's {len(full)} cells have results."]
+
+
+# The data card that describes each family's downstream dataset (examples/build_zoo.py).
+DATA_CARD = {"bc": "expert-demos", "rtg": "sampled-replay"}
+
+
+def data_versions(out: Path, cards: Path) -> list[str]:
+    """Per family, how many cells learned from the data its committed card describes and how
+    many from a copy made again elsewhere (the same command and seed on another CPU can give
+    other floats, an expert's actions, hence other demonstrations), and in which precision
+    they trained."""
+    counts: dict[str, dict[str, int]] = {}
+    differ: dict[str, set[str]] = {}
+    precisions: dict[str, Counter[str]] = {}
+    for path in sorted(out.glob(f"*/*/seed*/{RESULTS}")):
+        payload = json.loads(path.read_text())
+        family = METHODS[payload["method"]].family
+        card = cards / f"{DATA_CARD[family]}-{payload['task']}.json"
+        made = json.loads(card.read_text())["meta_sha256"] if card.is_file() else None
+        got = payload.get("dataset_sha256")
+        kind = "unrecorded" if got is None else "card" if got == made else "other"
+        by_kind = counts.setdefault(family, {"card": 0, "other": 0, "unrecorded": 0})
+        by_kind[kind] += 1
+        if kind == "other":
+            differ.setdefault(family, set()).add(payload["task"])
+        precision = payload.get("precision") or "unrecorded"
+        precisions.setdefault(family, Counter())[precision] += 1
+    lines = []
+    for family, c in counts.items():
+        line = (
+            f"- {family}: {c['card']} cells from the data its card describes, {c['other']} from "
+            f"another copy"
+        )
+        if differ.get(family):
+            line += f" ({', '.join(sorted(differ[family]))})"
+        trained = ", ".join(f"{n} {p}" for p, n in sorted(precisions[family].items()))
+        lines.append(
+            f"{line}, {c['unrecorded']} made before cells recorded their data; trained in "
+            f"{trained} (bf16 where the CPU computes it natively)"
+        )
+    return lines
 
 
 # The paper's claim at this machine's scale (the comparison issue): method -> (tasks it must

@@ -52,7 +52,7 @@ from torch.utils.data import DataLoader, Subset
 from tqdm.auto import tqdm
 
 from smart_agents.allocator import reuse_freed_memory
-from smart_agents.checkpoint import CheckpointMeta, save_checkpoint
+from smart_agents.checkpoint import CheckpointMeta, load_state_dict_strict, save_checkpoint
 from smart_agents.data.action_space import ActionSpaceLayout
 from smart_agents.data.sampler import WindowDataset, collate, held_out_episodes
 from smart_agents.data.store import Dataset
@@ -204,6 +204,16 @@ class _LossModule(nn.Module):
 
 
 # -- resumable state (safetensors + JSON: no pickle) ---------------------------------------
+
+
+def _changed_fields(saved: dict[str, Any], now: dict[str, Any]) -> dict[str, tuple[Any, Any]]:
+    """Fields whose values differ, ``{name: (saved, now)}``, compared as JSON stores them."""
+    now = json.loads(json.dumps(now))
+    return {
+        k: (saved.get(k), now.get(k))
+        for k in sorted(set(saved) | set(now))
+        if saved.get(k) != now.get(k)
+    }
 
 
 def _optimizer_tensors(optimizer: torch.optim.Optimizer) -> tuple[dict[str, Tensor], dict]:
@@ -382,6 +392,7 @@ class Trainer:
                 "schedule": self.schedule.state_dict(),
                 "optimizer": groups,
                 "train_config": self.cfg.to_dict(),
+                "model_config": self.model.config.to_dict(),
                 "world_size": self.world_size,
                 "wall_time_s": self.wall_time(),
             }
@@ -408,15 +419,26 @@ class Trainer:
                 f"{folder}/state.json: field 'world_size' is {state['world_size']} but this run has "
                 f"{self.world_size} processes; resume with the same torchrun size"
             )
+        saved_model = state.get("model_config")  # absent in states saved before it was kept
+        changed = _changed_fields(saved_model, self.model.config.to_dict()) if saved_model else {}
+        if changed:
+            raise ValueError(
+                f"{folder}/state.json: the run was saved with a different model "
+                f"({', '.join(f'{k}: saved {a!r}, now {b!r}' for k, (a, b) in changed.items())}); "
+                f"resume with the same model or train into a fresh output directory"
+            )
         tensors = load_file(str(folder / "state.safetensors"))
-        self.model.load_state_dict(
+        source = str(folder / "state.safetensors")
+        load_state_dict_strict(
+            self.model,
             {k[len("model.") :]: v for k, v in tensors.items() if k.startswith("model.")},
-            strict=True,
+            source,
         )
         if self.target_encoder is not None:
-            self.target_encoder.load_state_dict(
+            load_state_dict_strict(
+                self.target_encoder,
                 {k[len("target.") :]: v for k, v in tensors.items() if k.startswith("target.")},
-                strict=True,
+                source,
             )
         _load_optimizer(self.optimizer, tensors, state["optimizer"])
         self.schedule.load_state_dict(state["schedule"])

@@ -4,8 +4,12 @@ resuming by skipping, and the report."""
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import shutil
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -37,7 +41,7 @@ TINY = 36  # the smallest frame the CNN takes
 QUICK = {"num_workers": 0, "threads": 1}
 
 
-def _fake_result(out, task, method, seed, score, minutes=10.0):
+def _fake_result(out, task, method, seed, score, minutes=10.0, **recorded):
     folder = Run(task, method, seed).folder(out)
     folder.mkdir(parents=True)
     result = {"mean": score * 1000, "std": 1.0, "normalized_score": score, "wall_time_s": 60.0}
@@ -48,7 +52,30 @@ def _fake_result(out, task, method, seed, score, minutes=10.0):
         "seed": seed,
         "train_wall_time_s": minutes * 60 - 60.0,
     }
+    payload.update(recorded)
     (folder / RESULTS).write_text(json.dumps(payload))
+
+
+def test_the_report_counts_the_cells_whose_data_is_not_the_one_its_card_describes(tmp_path):
+    cards = tmp_path / "cards"
+    cards.mkdir()
+    (cards / "expert-demos-walker-walk.json").write_text(json.dumps({"meta_sha256": "aa"}))
+    out = tmp_path / "results"
+    _fake_result(out, "walker-walk", "bc-scratch", 0, 0.4)  # made before cells recorded it
+    _fake_result(out, "walker-walk", "bc-scratch", 1, 0.4, dataset_sha256="aa", precision="fp32")
+    _fake_result(
+        out, "walker-walk", "bc-smart-exploratory", 1, 0.5, dataset_sha256="bb", precision="fp32"
+    )
+    _fake_result(out, "finger-spin", "rtg-scratch", 0, 0.1, dataset_sha256="cc")  # no card
+    table = report(out, cards=cards).read_text()
+    data = table.split("## Data", 1)[1]
+    assert (
+        "- bc: 1 cells from the data its card describes, 1 from another copy (walker-walk), "
+        "1 made before cells recorded their data; trained in 2 fp32, 1 unrecorded" in data
+    )
+    assert "- rtg: 0 cells from the data its card describes, 1 from another copy (finger-spin)" in (
+        data
+    )
 
 
 def test_report_gives_seed_means_and_the_improvement_over_scratch(tmp_path):
@@ -144,6 +171,9 @@ def test_a_cell_trains_evaluates_its_last_checkpoint_and_is_skipped_when_done(tm
     assert not list(cfg.out.rglob("*.safetensors"))  # training state stays under runs/
     trained = json.loads(Path(payload["checkpoint"], "config.json").read_text())["training"]
     assert payload["train_wall_time_s"] == trained["wall_time_s"] > 0
+    meta = cfg.data / "demos" / "cartpole-balance" / "meta.json"
+    assert payload["dataset_sha256"] == hashlib.sha256(meta.read_bytes()).hexdigest()
+    assert payload["precision"] == trained["precision"] in ("bfloat16", "fp32")
     capsys.readouterr()
     run_grid(runs, recipe, cfg)
     assert "done" in capsys.readouterr().out
@@ -436,3 +466,40 @@ def test_side_by_side_progress_reads_the_last_logged_step(tmp_path):
     assert _logged_step(tmp_path) == 10
     with pytest.raises(ValueError, match="jobs"):
         run_side_by_side([], Recipe(), GridConfig(), jobs=0)
+
+
+_ORPHAN_SCRIPT = """
+import os, sys, time
+from pathlib import Path
+from smart_agents.comparison import _worker_pool, _worker_setup
+pool, _ = _worker_pool(1)
+pool.submit(_worker_setup, 1, Path(sys.argv[1]), False).result()
+print(pool.submit(os.getpid).result(), flush=True)
+pool.submit(time.sleep, 300)
+time.sleep(300)
+"""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except FileNotFoundError:
+        return False
+    return "State:\tZ" not in status  # a zombie has ended; only its parent has not reaped it
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the kernel's parent-death signal")
+def test_a_killed_grid_process_takes_its_workers_with_it(tmp_path):
+    parent = subprocess.Popen(
+        [sys.executable, "-c", _ORPHAN_SCRIPT, str(tmp_path / "worker.log")],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    worker = int(parent.stdout.readline())
+    assert _alive(worker)
+    parent.kill()  # SIGKILL: the grid process gets no chance to stop its workers itself
+    parent.wait()
+    deadline = time.time() + 30
+    while _alive(worker) and time.time() < deadline:
+        time.sleep(0.1)
+    assert not _alive(worker)

@@ -349,3 +349,19 @@ def test_a_registered_method_pretrains_through_the_one_recipe(datasets, tmp_path
     assert model.config.context_len == 5 and meta.training["kind"] == "frame_mse-pretrain"
     assert [r["frame"] != "" for r in _losses(tmp_path)] == [True, True]
     assert (tmp_path / "last" / "README.md").read_text().count("# Frame MSE") == 1
+
+
+def test_resume_with_another_model_names_the_changed_field(datasets, tmp_path):
+    def run(n_layer: int) -> None:
+        cfg = PretrainConfig(
+            datasets=datasets,
+            model_preset="tiny",
+            model_overrides={"n_layer": n_layer},
+            context_len=6,
+            train=_tiny_train(tmp_path),
+        )
+        pretrain(cfg, resume=True)
+
+    run(n_layer=2)
+    with pytest.raises(ValueError, match=r"n_layer: saved 2, now 1"):
+        run(n_layer=1)
