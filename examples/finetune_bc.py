@@ -39,7 +39,9 @@ from smart_agents.comparison import (
 )
 from smart_agents.data import collect, layout, open_dataset
 from smart_agents.evaluate import EvalResult, comparison_rows, markdown_table, write_results_json
+from smart_agents.precision import resolve_precision
 from smart_agents.report import collect_results
+from smart_agents.train import TrainConfig, resolve_device
 
 # The unseen task where the grid shows pretraining's clearest gain (README, The comparison).
 DEFAULT_TASK = "walker-walk"
@@ -83,6 +85,13 @@ def main(argv=None) -> dict:
 
     # 2-3. The grid's two cells: the same recipe from the pretrained weights and from scratch.
     recipe = recipe_from_args(args)
+    train = TrainConfig(**recipe.overrides)
+    device = resolve_device(train.device)
+    precision = resolve_precision(train.precision, device)
+    slow = " (no native bf16 here: expect about twice the minutes, README)" * (
+        device.type == "cpu" and precision == "fp32"
+    )
+    print(f"training on {device.type} in {precision}{slow}")
     grid_cfg = GridConfig(Path(args.data), out / "results", out / "runs")
     cells = []
     for name in (PRETRAINED, SCRATCH):

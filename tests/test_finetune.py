@@ -249,7 +249,7 @@ def test_rtg_refuses_data_without_rewards(checkpoint, tmp_path):
         )
 
 
-def test_main_job_runs_end_to_end_on_a_tiny_config(tmp_path):
+def test_main_job_runs_end_to_end_on_a_tiny_config(tmp_path, capsys):
     """examples/finetune_bc.py with a tiny checkpoint: real expert, real envs, both methods."""
     ckpt = _pretrained(tmp_path / "tiny-exploratory")
     spec = importlib.util.spec_from_file_location(
@@ -265,6 +265,13 @@ def test_main_job_runs_end_to_end_on_a_tiny_config(tmp_path):
     for r in results["results"].values():
         assert r["n_episodes"] == 2 and len(r["returns"]) == 2
     assert "relative improvement" in results["table"]
+    # It says which precision trains, and warns where the CPU has no native bf16.
+    from smart_agents.precision import resolve_precision
+
+    precision = resolve_precision("auto", torch.device("cpu"))
+    printed = capsys.readouterr().out
+    assert f"training on cpu in {precision}" in printed
+    assert ("no native bf16" in printed) == (precision == "fp32")
     # They are the grid's cells: each left its results.json where the grid would.
     cell = tmp_path / "job" / "results" / "cartpole-balance" / "bc-scratch" / "seed0"
     assert json.loads((cell / "results.json").read_text())["recipe"]["steps"] == 2
