@@ -138,8 +138,9 @@ def report(out: Path, cards: Path | None = None) -> Path | None:
         "",
         "## Data",
         "",
-        "Each cell records the sha256 of its dataset's meta.json; the data cards in "
-        "zoo/data/cards record the one they were made with.",
+        "Cells, by the data they learned from (each records the sha256 of its dataset's "
+        "meta.json; the data cards in zoo/data/cards record the one they describe) and the "
+        "precision they trained in (bf16 where the CPU computes it natively, else fp32).",
         "",
         *data_versions(out, cards if cards is not None else zoo_dir() / "data" / "cards"),
     ]
@@ -197,12 +198,15 @@ def coverage(
 DATA_CARD = {"bc": "expert-demos", "rtg": "sampled-replay"}
 
 
+NOT_RECORDED = "not recorded"  # cells made before results.json kept their data and precision
+
+
 def data_versions(out: Path, cards: Path) -> list[str]:
-    """Per family, how many cells learned from the data its committed card describes and how
-    many from a copy made again elsewhere (the same command and seed on another CPU can give
-    other floats, an expert's actions, hence other demonstrations), and in which precision
-    they trained."""
-    counts: dict[str, dict[str, int]] = {}
+    """A table, per family, of how many cells learned from the data its committed card
+    describes and how many from a copy made again elsewhere (the same command and seed on
+    another CPU can give other floats, an expert's actions, hence other demonstrations), and
+    in which precision they trained."""
+    data: dict[str, Counter[str]] = {}
     differ: dict[str, set[str]] = {}
     precisions: dict[str, Counter[str]] = {}
     for path in sorted(out.glob(f"*/*/seed*/{RESULTS}")):
@@ -211,25 +215,20 @@ def data_versions(out: Path, cards: Path) -> list[str]:
         card = cards / f"{DATA_CARD[family]}-{payload['task']}.json"
         made = json.loads(card.read_text())["meta_sha256"] if card.is_file() else None
         got = payload.get("dataset_sha256")
-        kind = "unrecorded" if got is None else "card" if got == made else "other"
-        by_kind = counts.setdefault(family, {"card": 0, "other": 0, "unrecorded": 0})
-        by_kind[kind] += 1
+        kind = NOT_RECORDED if got is None else "card" if got == made else "other"
+        data.setdefault(family, Counter())[kind] += 1
         if kind == "other":
             differ.setdefault(family, set()).add(payload["task"])
-        precision = payload.get("precision") or "unrecorded"
-        precisions.setdefault(family, Counter())[precision] += 1
-    lines = []
-    for family, c in counts.items():
-        line = (
-            f"- {family}: {c['card']} cells from the data its card describes, {c['other']} from "
-            f"another copy"
-        )
-        if differ.get(family):
-            line += f" ({', '.join(sorted(differ[family]))})"
+        precisions.setdefault(family, Counter())[payload.get("precision") or NOT_RECORDED] += 1
+    lines = [
+        "| family | the card's data | another copy | data not recorded | precision |",
+        "|---|---:|---:|---:|---|",
+    ]
+    for family, c in data.items():
+        tasks = f" ({', '.join(sorted(differ[family]))})" if differ.get(family) else ""
         trained = ", ".join(f"{n} {p}" for p, n in sorted(precisions[family].items()))
         lines.append(
-            f"{line}, {c['unrecorded']} made before cells recorded their data; trained in "
-            f"{trained} (bf16 where the CPU computes it natively)"
+            f"| {family} | {c['card']} | {c['other']}{tasks} | {c[NOT_RECORDED]} | {trained} |"
         )
     return lines
 

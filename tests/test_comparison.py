@@ -69,13 +69,8 @@ def test_the_report_counts_the_cells_whose_data_is_not_the_one_its_card_describe
     _fake_result(out, "finger-spin", "rtg-scratch", 0, 0.1, dataset_sha256="cc")  # no card
     table = report(out, cards=cards).read_text()
     data = table.split("## Data", 1)[1]
-    assert (
-        "- bc: 1 cells from the data its card describes, 1 from another copy (walker-walk), "
-        "1 made before cells recorded their data; trained in 2 fp32, 1 unrecorded" in data
-    )
-    assert "- rtg: 0 cells from the data its card describes, 1 from another copy (finger-spin)" in (
-        data
-    )
+    assert "| bc | 1 | 1 (walker-walk) | 1 | 2 fp32, 1 not recorded |" in data
+    assert "| rtg | 0 | 1 (finger-spin) | 0 | 1 not recorded |" in data
 
 
 def test_report_gives_seed_means_and_the_improvement_over_scratch(tmp_path):
