@@ -12,6 +12,7 @@ from safetensors.torch import load_file, save_file
 import smart_agents  # noqa: F401  (registers the envs)
 from smart_agents.checkpoint import CheckpointError, load_checkpoint
 from smart_agents.policy import SMARTPolicy, hidden_at
+from smart_agents.precision import cpu_supports_bf16
 
 S = IMAGE_SIZE
 
@@ -285,6 +286,7 @@ def test_rtg_reward_feedback():
     bc.predict(frames(rng))
 
 
+@pytest.mark.skipif(not cpu_supports_bf16(), reason="this CPU has no native bf16")
 def test_bf16_is_close_to_fp32_and_follows_weight_updates():
     model, meta = tiny_model(head_scale=13.0)
     fp32 = SMARTPolicy(model, meta, precision="fp32")
@@ -302,6 +304,19 @@ def test_bf16_is_close_to_fp32_and_follows_weight_updates():
     a16, _ = bf16.predict(obs)
     assert np.abs(a32 - a16).max() < 0.1
     assert model.bc_head.weight.dtype == torch.float32  # the user's model stays fp32
+
+
+def test_bf16_where_the_cpu_has_none_is_refused_and_auto_falls_back_to_fp32(monkeypatch):
+    import smart_agents.precision as precision
+
+    monkeypatch.setattr(precision, "cpu_supports_bf16", lambda: False)
+    model, meta = tiny_model()
+    with pytest.raises(ValueError, match="no native bf16 support"):
+        SMARTPolicy(model, meta, precision="bf16", device="cpu")
+    auto = SMARTPolicy(model, meta, precision="auto", device="cpu")
+    fp32 = SMARTPolicy(model, meta, precision="fp32", device="cpu")
+    obs = frames(np.random.default_rng(0), 2)
+    assert np.array_equal(auto.predict(obs)[0], fp32.predict(obs)[0])
 
 
 def test_long_episodes_keep_the_last_timestep_embedding():
