@@ -209,13 +209,15 @@ def data_versions(out: Path, cards: Path) -> list[str]:
     data: dict[str, Counter[str]] = {}
     differ: dict[str, set[str]] = {}
     precisions: dict[str, Counter[str]] = {}
+    made: dict[Path, str | None] = {}  # card -> the sha256 it records, each card read once
     for path in sorted(out.glob(f"*/*/seed*/{RESULTS}")):
         payload = json.loads(path.read_text())
         family = METHODS[payload["method"]].family
         card = cards / f"{DATA_CARD[family]}-{payload['task']}.json"
-        made = json.loads(card.read_text())["meta_sha256"] if card.is_file() else None
+        if card not in made:
+            made[card] = json.loads(card.read_text())["meta_sha256"] if card.is_file() else None
         got = payload.get("dataset_sha256")
-        kind = NOT_RECORDED if got is None else "card" if got == made else "other"
+        kind = NOT_RECORDED if got is None else "card" if got == made[card] else "other"
         data.setdefault(family, Counter())[kind] += 1
         if kind == "other":
             differ.setdefault(family, set()).add(payload["task"])

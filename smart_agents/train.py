@@ -427,8 +427,8 @@ class Trainer:
                 f"({', '.join(f'{k}: saved {a!r}, now {b!r}' for k, (a, b) in changed.items())}); "
                 f"resume with the same model or train into a fresh output directory"
             )
-        tensors = load_file(str(folder / "state.safetensors"))
         source = str(folder / "state.safetensors")
+        tensors = load_file(source)
         load_state_dict_strict(
             self.model,
             {k[len("model.") :]: v for k, v in tensors.items() if k.startswith("model.")},
