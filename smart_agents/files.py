@@ -132,3 +132,19 @@ __all__ = [
     "replace_dir",
     "sha256_file",
 ]
+
+
+def json_differences(a: Any, b: Any, prefix: str = "") -> dict[str, tuple[Any, Any]]:
+    """Every leaf where two JSON-like values differ, ``{dotted path: (a's, b's)}``, in sorted
+    key order; lists of one length are compared item by item, anything else as a whole."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        out: dict[str, tuple[Any, Any]] = {}
+        for key in sorted(set(a) | set(b)):
+            out |= json_differences(a.get(key), b.get(key), f"{prefix}.{key}" if prefix else key)
+        return out
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)) and len(a) == len(b):
+        out = {}
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            out |= json_differences(x, y, f"{prefix}[{i}]")
+        return out
+    return {} if a == b else {prefix: (a, b)}

@@ -56,7 +56,7 @@ from smart_agents.checkpoint import CheckpointMeta, load_state_dict_strict, save
 from smart_agents.data.action_space import ActionSpaceLayout
 from smart_agents.data.sampler import WindowDataset, collate, held_out_episodes
 from smart_agents.data.store import Dataset
-from smart_agents.files import atomic_write, replace_dir
+from smart_agents.files import atomic_write, json_differences, replace_dir
 from smart_agents.model import ControlTransformer, dataclass_from_dict
 from smart_agents.objectives import MOMENTUM_TAU, make_momentum_encoder
 from smart_agents.precision import PRECISIONS, autocast_dtype
@@ -204,16 +204,6 @@ class _LossModule(nn.Module):
 
 
 # -- resumable state (safetensors + JSON: no pickle) ---------------------------------------
-
-
-def _changed_fields(saved: dict[str, Any], now: dict[str, Any]) -> dict[str, tuple[Any, Any]]:
-    """Fields whose values differ, ``{name: (saved, now)}``, compared as JSON stores them."""
-    now = json.loads(json.dumps(now))
-    return {
-        k: (saved.get(k), now.get(k))
-        for k in sorted(set(saved) | set(now))
-        if saved.get(k) != now.get(k)
-    }
 
 
 def _optimizer_tensors(optimizer: torch.optim.Optimizer) -> tuple[dict[str, Tensor], dict]:
@@ -420,7 +410,9 @@ class Trainer:
                 f"{self.world_size} processes; resume with the same torchrun size"
             )
         saved_model = state.get("model_config")  # absent in states saved before it was kept
-        changed = _changed_fields(saved_model, self.model.config.to_dict()) if saved_model else {}
+        # compared as JSON stores them (tuples become lists)
+        now = json.loads(json.dumps(self.model.config.to_dict()))
+        changed = json_differences(saved_model, now) if saved_model else {}
         if changed:
             raise ValueError(
                 f"{folder}/state.json: the run was saved with a different model "

@@ -1,4 +1,5 @@
-"""Atomic writes and sha256: never a half-written file, one digest for one or several files."""
+"""Atomic writes, sha256 and JSON differences: never a half-written file, one digest for one or
+several files, every differing field named."""
 
 import hashlib
 
@@ -9,6 +10,7 @@ from smart_agents.files import (
     atomic_write,
     atomic_write_json,
     exclusive_lock,
+    json_differences,
     sha256_file,
 )
 
@@ -56,3 +58,18 @@ def test_an_atomic_write_gets_the_mode_a_plain_write_gets(tmp_path):
     atomic_write_text(tmp_path / "atomic.txt", "x")
     mode = (tmp_path / "plain.txt").stat().st_mode & 0o777
     assert (tmp_path / "atomic.txt").stat().st_mode & 0o777 == mode  # not mkstemp's 0600
+
+
+def test_json_differences_name_every_differing_leaf_by_its_path():
+    saved = {"n_layer": 2, "render": {"size": 84, "preset": "fast"}, "seeds": [0, 1], "k": (1, 2)}
+    now = {"n_layer": 1, "render": {"size": 84, "preset": "paper"}, "seeds": [0, 2, 3], "k": [1, 2]}
+    assert json_differences(saved, now) == {
+        "n_layer": (2, 1),
+        "render.preset": ("fast", "paper"),
+        "seeds": ([0, 1], [0, 2, 3]),  # lists of another length differ as a whole
+    }
+    assert json_differences({"a": 1}, {"b": 1}, "meta") == {
+        "meta.a": (1, None),
+        "meta.b": (None, 1),
+    }
+    assert json_differences(saved, dict(saved)) == {}

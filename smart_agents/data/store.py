@@ -44,7 +44,13 @@ from typing import Any
 
 import numpy as np
 
-from smart_agents.files import TMP_PREFIX, atomic_write_json, fsync_dir, sha256_file
+from smart_agents.files import (
+    TMP_PREFIX,
+    atomic_write_json,
+    fsync_dir,
+    json_differences,
+    sha256_file,
+)
 
 FORMAT = "smart-agents-dataset"
 FORMAT_VERSION = 1
@@ -219,19 +225,7 @@ def package_versions() -> dict[str, str]:
 
 def _first_difference(a: Any, b: Any, prefix: str) -> str | None:
     """Dotted path of the first field where two JSON-like values differ."""
-    if isinstance(a, dict) and isinstance(b, dict):
-        for key in sorted(set(a) | set(b)):
-            sub = _first_difference(a.get(key), b.get(key), f"{prefix}.{key}" if prefix else key)
-            if sub is not None:
-                return sub
-        return None
-    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)) and len(a) == len(b):
-        for i, (x, y) in enumerate(zip(a, b, strict=True)):
-            sub = _first_difference(x, y, f"{prefix}[{i}]")
-            if sub is not None:
-                return sub
-        return None
-    return None if a == b else prefix
+    return next(iter(json_differences(a, b, prefix)), None)
 
 
 def _read_json(path: Path) -> dict:
