@@ -151,16 +151,22 @@ def report(out: Path, cards: Path | None = None) -> Path | None:
     return path
 
 
-def cell_minutes(out: Path) -> dict[str, list[float]]:
-    """{method: minutes of each finished cell under ``out``}, training and evaluation: what
-    the cells still to run will cost on the machine that ran these."""
-    minutes: dict[str, list[float]] = {}
+NOT_RECORDED = "not recorded"  # cells made before results.json kept their data and precision
+
+
+def cell_minutes(out: Path) -> dict[str, dict[str, list[float]]]:
+    """{method: {precision: minutes of each finished cell under ``out``}}, training and
+    evaluation: what the cells still to run will cost, apart for each precision, because a CPU
+    without native bf16 trains in fp32 at about half the speed."""
+    minutes: dict[str, dict[str, list[float]]] = {}
     for path in sorted(out.glob(f"*/*/seed*/{RESULTS}")):
         payload = json.loads(path.read_text())
         train_s = payload.get("train_wall_time_s")
         eval_s = payload["results"][payload["method"]].get("wall_time_s")
         if train_s is not None and eval_s is not None:
-            minutes.setdefault(payload["method"], []).append((train_s + eval_s) / 60)
+            precision = payload.get("precision") or NOT_RECORDED
+            by_precision = minutes.setdefault(payload["method"], {})
+            by_precision.setdefault(precision, []).append((train_s + eval_s) / 60)
     return minutes
 
 
@@ -173,7 +179,8 @@ def seed_wins(scores: dict[tuple[str, str], dict[int, float]], method: str) -> t
 
 
 def coverage(
-    scores: dict[tuple[str, str], dict[int, float]], minutes: dict[str, list[float]] | None = None
+    scores: dict[tuple[str, str], dict[int, float]],
+    minutes: dict[str, dict[str, list[float]]] | None = None,
 ) -> list[str]:
     """How much of the whole grid (every method, task and seed) has results, method by method,
     and the median minutes a finished cell took: a partial table says what it rests on and
@@ -181,14 +188,18 @@ def coverage(
     minutes = minutes or {}
     full = grid(PAPER_TASKS, list(METHODS), GRID_SEEDS)
     lines = [
-        "| method | cells with results | of | minutes per cell (median) |",
+        "| method | cells with results | of | minutes per cell (median, by precision) |",
         "|---|---:|---:|---:|",
     ]
     total = 0
     for method in METHODS:
         cells = [run for run in full if run.method == method]
         done = sum(run.seed in scores.get((run.task, method), {}) for run in cells)
-        took = f"{np.median(minutes[method]):.1f}" if minutes.get(method) else "-"
+        took = "; ".join(
+            f"{np.median(m):.1f} {precision}"
+            for precision, m in sorted(minutes.get(method, {}).items())
+        )
+        took = took or "-"
         lines.append(f"| {method} | {done} | {len(cells)} | {took} |")
         total += done
     return [*lines, "", f"{total} of the grid's {len(full)} cells have results."]
@@ -196,9 +207,6 @@ def coverage(
 
 # The data card that describes each family's downstream dataset (examples/build_zoo.py).
 DATA_CARD = {"bc": "expert-demos", "rtg": "sampled-replay"}
-
-
-NOT_RECORDED = "not recorded"  # cells made before results.json kept their data and precision
 
 
 def data_versions(out: Path, cards: Path) -> list[str]:

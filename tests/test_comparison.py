@@ -67,9 +67,12 @@ def test_the_report_counts_the_cells_whose_data_is_not_the_one_its_card_describe
         out, "walker-walk", "bc-smart-exploratory", 1, 0.5, dataset_sha256="bb", precision="fp32"
     )
     _fake_result(out, "finger-spin", "rtg-scratch", 0, 0.1, dataset_sha256="cc")  # no card
+    _fake_result(out, "finger-spin", "bc-scratch", 0, 0.4, minutes=20.0, precision="fp32")
     table = report(out, cards=cards).read_text()
+    # Minutes per cell, apart for each precision: fp32 cells 10 and 20, one unrecorded of 10.
+    assert "| bc-scratch | 3 | 30 | 15.0 fp32; 10.0 not recorded |" in table
     data = table.split("## Data", 1)[1]
-    assert "| bc | 1 | 1 (walker-walk) | 1 | 2 fp32, 1 not recorded |" in data
+    assert "| bc | 1 | 1 (walker-walk) | 2 | 3 fp32, 1 not recorded |" in data
     assert "| rtg | 0 | 1 (finger-spin) | 0 | 1 not recorded |" in data
 
 
@@ -115,9 +118,8 @@ def test_report_gives_seed_means_and_the_improvement_over_scratch(tmp_path):
     assert "is 0.92x bc-smart-exploratory's on 1 tasks (3 task-seed pairs)" in table
     # What the table rests on: 12 cells, of 30 per BC method over the ten tasks and 3 seeds.
     # and the median minutes of a finished cell (training and evaluation): 10, 10, 10 and 30.
-    assert (
-        "| bc-scratch | 4 | 30 | 10.0 |" in table and "| bc-smart-random | 4 | 30 | 10.0 |" in table
-    )
+    assert "| bc-scratch | 4 | 30 | 10.0 not recorded |" in table
+    assert "| bc-smart-random | 4 | 30 | 10.0 not recorded |" in table
     assert "| bc-dt | 0 | 12 | - |" in table and "12 of the grid's 198 cells have results" in table
     assert (tmp_path / "paper_table.png").stat().st_size > 0
     # The pretrained checkpoints' cards get their measured results, once however often rerun.
