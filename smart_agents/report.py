@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from smart_agents.catalog import PAPER_TASKS
+from smart_agents.catalog import PAPER_TASKS, get_task
 from smart_agents.comparison import GRID_SEEDS, GRID_STARTS, METHODS, RESULTS, SCRATCH, grid
 from smart_agents.files import atomic_write_text
 from smart_agents.resources import zoo_dir
@@ -318,6 +318,7 @@ def plot_grid(
             ax.bar(xs, [np.mean(v) if v else np.nan for v in by_task], width, label=method)
             for x, seeds in zip(xs, by_task):
                 ax.scatter([x] * len(seeds), seeds, s=8, color="black", zorder=3)
+        _mark_roles(ax, tasks)
         ax.set_xticks(np.arange(len(tasks)), tasks, rotation=30, ha="right")
         ax.set_ylabel("normalised score")
         ax.set_title(family.upper(), fontsize=9)
@@ -325,6 +326,43 @@ def plot_grid(
         ax.grid(axis="y", alpha=0.3)
     fig.savefig(path, dpi=120)
     return path
+
+
+# How the paper groups its ten tasks (the catalog's roles), as the bar charts label them.
+ROLE_LABELS = {
+    "pretrain": "pretraining tasks",
+    "unseen-task": "unseen tasks",
+    "unseen-domain": "unseen domains",
+}
+
+
+def role_groups(tasks: Sequence[str]) -> list[tuple[int, int, str]]:
+    """The runs of neighbouring tasks of one catalog role, ``(first index, end index, role)``."""
+    groups: list[tuple[int, int, str]] = []
+    for i, task in enumerate(tasks):
+        role = get_task(task).role
+        if groups and groups[-1][2] == role:
+            groups[-1] = (groups[-1][0], i + 1, role)
+        else:
+            groups.append((i, i + 1, role))
+    return groups
+
+
+def _mark_roles(ax, tasks: list[str]) -> None:
+    """A dashed line between the task groups and each group's name above its bars."""
+    for start, end, role in role_groups(tasks):
+        if start:
+            ax.axvline(start - 0.5, color="grey", linestyle="--", linewidth=0.8)
+        ax.text(
+            (start + end - 1) / 2,
+            1.0,
+            ROLE_LABELS.get(role, role),
+            transform=ax.get_xaxis_transform(),
+            ha="center",
+            va="bottom",
+            fontsize=7,
+            color="grey",
+        )
 
 
 def plot_curves(out: Path, path: Path) -> Path | None:

@@ -19,7 +19,7 @@ from safetensors.torch import load_file
 
 from smart_agents import SMARTPolicy
 from smart_agents import zoo as zoo_registry
-from smart_agents.catalog import PAPER_PRETRAIN_TASKS, get_task
+from smart_agents.catalog import PAPER_PRETRAIN_TASKS, PAPER_TASKS, get_task
 from smart_agents.comparison import (
     METHODS,
     PRETRAINED,
@@ -34,7 +34,14 @@ from smart_agents.comparison import (
 )
 from smart_agents.data import layout
 from smart_agents.files import exclusive_lock
-from smart_agents.report import CARD_SECTION, collect_results, report, summarize, update_model_cards
+from smart_agents.report import (
+    CARD_SECTION,
+    collect_results,
+    report,
+    role_groups,
+    summarize,
+    update_model_cards,
+)
 from smart_agents.resources import zoo_dir
 
 TINY = 36  # the smallest frame the CNN takes
@@ -500,3 +507,17 @@ def test_a_killed_grid_process_takes_its_workers_with_it(tmp_path):
     while _alive(worker) and time.time() < deadline:
         time.sleep(0.1)
     assert not _alive(worker)
+
+
+def test_the_bar_charts_group_the_tasks_as_the_paper_does():
+    assert role_groups(PAPER_TASKS) == [
+        (0, 5, "pretrain"),
+        (5, 8, "unseen-task"),
+        (8, 10, "unseen-domain"),
+    ]
+    # A subset keeps its order; a role that comes back starts a new group.
+    assert role_groups(["walker-walk", "finger-spin", "cartpole-swingup", "hopper-hop"]) == [
+        (0, 1, "unseen-task"),
+        (1, 2, "unseen-domain"),
+        (2, 4, "pretrain"),
+    ]
