@@ -1,4 +1,4 @@
-"""Files that are never half-written, and their sha256.
+"""Files that are never half-written, their sha256, and how two JSON records differ.
 
 Every file the library writes for later reading (checkpoints, datasets' JSON, the zoo registry,
 results, resume state) goes through :func:`atomic_write`: the bytes go to a temporary file in the
@@ -123,17 +123,6 @@ def sha256_file(path: str | os.PathLike, *more: str | os.PathLike) -> str:
     return digest.hexdigest()
 
 
-__all__ = [
-    "TMP_PREFIX",
-    "atomic_write",
-    "atomic_write_json",
-    "atomic_write_text",
-    "fsync_dir",
-    "replace_dir",
-    "sha256_file",
-]
-
-
 def json_differences(a: Any, b: Any, prefix: str = "") -> dict[str, tuple[Any, Any]]:
     """Every leaf where two JSON-like values differ, ``{dotted path: (a's, b's)}``, in sorted
     key order; lists of one length are compared item by item, anything else as a whole."""
@@ -148,3 +137,15 @@ def json_differences(a: Any, b: Any, prefix: str = "") -> dict[str, tuple[Any, A
             out |= json_differences(x, y, f"{prefix}[{i}]")
         return out
     return {} if a == b else {prefix: (a, b)}
+
+
+__all__ = [
+    "TMP_PREFIX",
+    "atomic_write",
+    "atomic_write_json",
+    "atomic_write_text",
+    "fsync_dir",
+    "json_differences",
+    "replace_dir",
+    "sha256_file",
+]
