@@ -32,12 +32,16 @@ method's family (``sac-cnn``: BC's, whose data holds its env steps).
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import json
+import os
 import shutil
+import signal
+import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -486,7 +490,6 @@ def _worker_pool(jobs: int):
     gets: ``cpu_count // jobs``. Spawned: a fresh interpreter each, not a fork of this one's
     threads and torch state."""
     import multiprocessing
-    import os
     from concurrent.futures import ProcessPoolExecutor
 
     if jobs < 1:
@@ -499,16 +502,36 @@ def _run_one_logged(
     run: Run, recipe: Recipe, grid_cfg: GridConfig, method: Method, threads: int, log: Path
 ) -> dict[str, Any]:
     """:func:`run_one` in a worker process: ``threads`` torch threads, its output to ``log``."""
-    _worker_setup(threads, log, stdout=True)
-    return run_one(run, recipe, grid_cfg, method)
+    with _worker(threads, log, stdout=True):
+        return run_one(run, recipe, grid_cfg, method)
+
+
+@contextlib.contextmanager
+def _worker(threads: int, log: Path, stdout: bool) -> Iterator[None]:
+    """A worker process's task (see :func:`_worker_setup`). When the task ends and the parent
+    has died, the process ends too: the parent's death stopped the trainer (its state saved),
+    and the pool would otherwise wait, idle but holding its memory, for work nobody sends."""
+    _worker_setup(threads, log, stdout)
+    try:
+        yield
+    finally:
+        if _parent_gone():
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(128 + signal.SIGTERM)
+
+
+def _parent_gone() -> bool:
+    """Whether this worker's parent has died (the worker was handed to another process)."""
+    import multiprocessing
+
+    parent = multiprocessing.parent_process()
+    return parent is not None and os.getppid() != parent.pid
 
 
 def _worker_setup(threads: int, log: Path, stdout: bool) -> None:
     """A worker process's torch threads, and its stderr (progress bars), and stdout if asked,
     appended to ``log``: the file descriptors too, so what C++ code prints lands there."""
-    import os
-    import sys
-
     import torch
 
     _end_with_parent()
@@ -529,16 +552,11 @@ def _end_with_parent() -> None:
     handles it: it saves its state and stops. A grid whose process is killed would otherwise
     leave its workers training on, unseen, beside the next run of the same command."""
     import ctypes
-    import multiprocessing
-    import os
-    import signal
-    import sys
 
     if sys.platform.startswith("linux"):
         PR_SET_PDEATHSIG = 1  # from <sys/prctl.h>
         ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-        parent = multiprocessing.parent_process()
-        if parent is not None and os.getppid() != parent.pid:  # it died before the call
+        if _parent_gone():  # it died before the call
             os.kill(os.getpid(), signal.SIGTERM)
 
 
@@ -624,8 +642,8 @@ def _grid_worker(
     log: Path,
     only_ran: bool,
 ) -> list[Run]:
-    _worker_setup(threads, log, stdout=False)
-    return run_grid(runs, recipe, grid_cfg, only_ran=only_ran)
+    with _worker(threads, log, stdout=False):
+        return run_grid(runs, recipe, grid_cfg, only_ran=only_ran)
 
 
 def _run_cell(

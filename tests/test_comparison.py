@@ -473,14 +473,24 @@ def test_side_by_side_progress_reads_the_last_logged_step(tmp_path):
 
 
 _ORPHAN_SCRIPT = """
-import os, sys, time
+import os, signal, sys, time
 from pathlib import Path
-from smart_agents.comparison import _worker_pool, _worker_setup
-pool, _ = _worker_pool(1)
-pool.submit(_worker_setup, 1, Path(sys.argv[1]), False).result()
-print(pool.submit(os.getpid).result(), flush=True)
-pool.submit(time.sleep, 300)
-time.sleep(300)
+from smart_agents.comparison import _worker, _worker_pool
+
+def stop_as_the_trainer_does(log):
+    # The trainer turns SIGTERM into a clean stop (state saved) and raises.
+    with _worker(1, Path(log), stdout=False):
+        stopped = []
+        signal.signal(signal.SIGTERM, lambda signum, frame: stopped.append(signum))
+        while not stopped:
+            time.sleep(0.05)
+        raise KeyboardInterrupt(f"stopped by signal {stopped[0]}")
+
+if __name__ == "__main__":
+    pool, _ = _worker_pool(1)
+    print(pool.submit(os.getpid).result(), flush=True)
+    pool.submit(stop_as_the_trainer_does, sys.argv[1])
+    time.sleep(300)
 """
 
 
@@ -494,13 +504,16 @@ def _alive(pid: int) -> bool:
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the kernel's parent-death signal")
 def test_a_killed_grid_process_takes_its_workers_with_it(tmp_path):
+    script = tmp_path / "grid.py"  # a file: spawned workers import their task from it
+    script.write_text(_ORPHAN_SCRIPT)
     parent = subprocess.Popen(
-        [sys.executable, "-c", _ORPHAN_SCRIPT, str(tmp_path / "worker.log")],
+        [sys.executable, str(script), str(tmp_path / "worker.log")],
         stdout=subprocess.PIPE,
         text=True,
     )
     worker = int(parent.stdout.readline())
     assert _alive(worker)
+    time.sleep(1.0)  # the worker is in its task
     parent.kill()  # SIGKILL: the grid process gets no chance to stop its workers itself
     parent.wait()
     deadline = time.time() + 30
