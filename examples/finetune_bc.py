@@ -88,7 +88,7 @@ def main(argv=None) -> dict:
     train = TrainConfig(**recipe.overrides)
     device = resolve_device(train.device)
     precision = resolve_precision(train.precision, device)
-    slow = " (no native bf16 here: expect about twice the minutes, README)" * (
+    slow = " (no native bf16 here: expect about 1.4x the minutes, README)" * (
         device.type == "cpu" and precision == "fp32"
     )
     print(f"training on {device.type} in {precision}{slow}")
