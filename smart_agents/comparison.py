@@ -53,6 +53,7 @@ from smart_agents.files import exclusive_lock, replace_dir, sha256_file
 
 RESULTS = "results.json"
 LOG = "log.txt"  # a side-by-side cell's output (run_side_by_side), in its training folder
+INTERRUPTED = 130  # the exit status of a worker whose cell a signal stopped (the CLI exits so too)
 PROGRESS_POLL_S = 2.0  # how often run_side_by_side's bars read their cells' logs
 PRETRAINED = "pretrained"  # under --out: the starts the grid pretrains, kept with the results
 # The baselines' four tasks: one pretraining task, one unseen task, both unseen domains.
@@ -488,14 +489,17 @@ def run_side_by_side(
 def _worker_pool(jobs: int):
     """A pool of ``jobs`` worker processes (not started until used) and the torch threads each
     gets: ``cpu_count // jobs``. Spawned: a fresh interpreter each, not a fork of this one's
-    threads and torch state."""
+    threads and torch state. Each one ends with this process (:func:`_end_with_parent`), from
+    its start: an idle worker too, which would otherwise wait for work forever, since every
+    worker holds the task queue's write end and so never reads its end."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
     if jobs < 1:
         raise ValueError(f"jobs must be >= 1, got {jobs}")
     context = multiprocessing.get_context("spawn")
-    return ProcessPoolExecutor(jobs, mp_context=context), max(1, (os.cpu_count() or 1) // jobs)
+    pool = ProcessPoolExecutor(jobs, mp_context=context, initializer=_end_with_parent)
+    return pool, max(1, (os.cpu_count() or 1) // jobs)
 
 
 def _run_one_logged(
@@ -508,17 +512,17 @@ def _run_one_logged(
 
 @contextlib.contextmanager
 def _worker(threads: int, log: Path, stdout: bool) -> Iterator[None]:
-    """A worker process's task (see :func:`_worker_setup`). When the task ends and the parent
-    has died, the process ends too: the parent's death stopped the trainer (its state saved),
-    and the pool would otherwise wait, idle but holding its memory, for work nobody sends."""
+    """A worker process's task (see :func:`_worker_setup`). A task the trainer stopped on a
+    signal (its state saved) ends the process: the signal was the parent's death
+    (:func:`_end_with_parent`) or an interrupt of the whole grid, and the pool would otherwise
+    wait, idle but holding its memory, for work nobody sends."""
     _worker_setup(threads, log, stdout)
     try:
         yield
-    finally:
-        if _parent_gone():
-            sys.stdout.flush()
-            sys.stderr.flush()
-            os._exit(128 + signal.SIGTERM)
+    except KeyboardInterrupt as exc:
+        print(exc, file=sys.stderr, flush=True)
+        sys.stdout.flush()
+        os._exit(INTERRUPTED)
 
 
 def _parent_gone() -> bool:
@@ -534,7 +538,6 @@ def _worker_setup(threads: int, log: Path, stdout: bool) -> None:
     appended to ``log``: the file descriptors too, so what C++ code prints lands there."""
     import torch
 
-    _end_with_parent()
     torch.set_num_threads(threads)
     log.parent.mkdir(parents=True, exist_ok=True)
     f = open(log, "a", buffering=1)  # noqa: SIM115 (open for the process's life)

@@ -477,19 +477,25 @@ import os, signal, sys, time
 from pathlib import Path
 from smart_agents.comparison import _worker, _worker_pool
 
-def stop_as_the_trainer_does(log):
+def stop_as_the_trainer_does(log, ready):
     # The trainer turns SIGTERM into a clean stop (state saved) and raises.
     with _worker(1, Path(log), stdout=False):
         stopped = []
         signal.signal(signal.SIGTERM, lambda signum, frame: stopped.append(signum))
+        Path(ready).touch()
         while not stopped:
             time.sleep(0.05)
         raise KeyboardInterrupt(f"stopped by signal {stopped[0]}")
 
 if __name__ == "__main__":
+    log, ready, in_task = sys.argv[1], Path(sys.argv[2]), sys.argv[3] == "task"
     pool, _ = _worker_pool(1)
-    print(pool.submit(os.getpid).result(), flush=True)
-    pool.submit(stop_as_the_trainer_does, sys.argv[1])
+    pid = pool.submit(os.getpid).result()
+    if in_task:
+        pool.submit(stop_as_the_trainer_does, log, ready)
+        while not ready.exists():
+            time.sleep(0.05)
+    print(pid, flush=True)
     time.sleep(300)
 """
 
@@ -503,17 +509,18 @@ def _alive(pid: int) -> bool:
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the kernel's parent-death signal")
-def test_a_killed_grid_process_takes_its_workers_with_it(tmp_path):
+@pytest.mark.parametrize("where", ["idle", "task"])
+def test_a_killed_grid_process_takes_its_workers_with_it(tmp_path, where):
+    # A worker waiting for work, and one training (which stops cleanly on the signal).
     script = tmp_path / "grid.py"  # a file: spawned workers import their task from it
     script.write_text(_ORPHAN_SCRIPT)
     parent = subprocess.Popen(
-        [sys.executable, str(script), str(tmp_path / "worker.log")],
+        [sys.executable, str(script), str(tmp_path / "worker.log"), str(tmp_path / "ready"), where],
         stdout=subprocess.PIPE,
         text=True,
     )
     worker = int(parent.stdout.readline())
     assert _alive(worker)
-    time.sleep(1.0)  # the worker is in its task
     parent.kill()  # SIGKILL: the grid process gets no chance to stop its workers itself
     parent.wait()
     deadline = time.time() + 30
