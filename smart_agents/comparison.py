@@ -525,14 +525,6 @@ def _worker(threads: int, log: Path, stdout: bool) -> Iterator[None]:
         os._exit(INTERRUPTED)
 
 
-def _parent_gone() -> bool:
-    """Whether this worker's parent has died (the worker was handed to another process)."""
-    import multiprocessing
-
-    parent = multiprocessing.parent_process()
-    return parent is not None and os.getppid() != parent.pid
-
-
 def _worker_setup(threads: int, log: Path, stdout: bool) -> None:
     """A worker process's torch threads, and its stderr (progress bars), and stdout if asked,
     appended to ``log``: the file descriptors too, so what C++ code prints lands there."""
@@ -559,7 +551,10 @@ def _end_with_parent() -> None:
     if sys.platform.startswith("linux"):
         PR_SET_PDEATHSIG = 1  # from <sys/prctl.h>
         ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-        if _parent_gone():  # it died before the call
+        import multiprocessing
+
+        parent = multiprocessing.parent_process()
+        if parent is not None and os.getppid() != parent.pid:  # it died before the call
             os.kill(os.getpid(), signal.SIGTERM)
 
 
