@@ -40,7 +40,7 @@ from smart_agents.comparison import (
 from smart_agents.data import collect, layout, open_dataset
 from smart_agents.evaluate import EvalResult, comparison_rows, markdown_table, write_results_json
 from smart_agents.precision import resolve_precision
-from smart_agents.report import collect_results
+from smart_agents.report import collect_results, read_results
 from smart_agents.train import TrainConfig, resolve_device
 
 # The unseen task where the grid shows pretraining's clearest gain (README, The comparison).
@@ -114,7 +114,7 @@ def main(argv=None) -> dict:
         f"batch {recipe.batch_size}, seed {args.seed}, {recipe.episodes} evaluation episodes\n"
     )
     print(table)
-    grid = collect_results(Path(args.results))
+    grid = collect_results(read_results(Path(args.results)))
     if all((spec.name, m) in grid for m in (PRETRAINED, SCRATCH)):
         seeds = {m: grid[(spec.name, m)] for m in (PRETRAINED, SCRATCH)}
         means = {m: sum(v.values()) / len(v) for m, v in seeds.items()}

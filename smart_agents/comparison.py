@@ -828,11 +828,26 @@ def cmd_paper_table(args) -> int:
             left = run_grid(runs, recipe, grid_cfg)
         if left:
             print(f"{len(left)} cell(s) left to the other processes running this grid")
-    from smart_agents.report import collect_results, report, summarize, update_model_cards
+    from smart_agents.report import (
+        collect_results,
+        read_results,
+        report,
+        summarize,
+        update_model_cards,
+    )
 
     path = report(out)
     print(f"report: {path}" if path else f"no results under {out} yet")
     if path is not None and zoo is not None:
-        for card in update_model_cards(summarize(collect_results(out)), zoo):
-            print(f"model card: {card}")
+        for card in update_model_cards(summarize(collect_results(read_results(out))), zoo):
+            print(f"model card: {_shown(card)}")
     return 0
+
+
+def _shown(path: Path) -> Path:
+    """``path`` from the working directory where it lies under it (the package zoo's are
+    absolute), else as it is."""
+    try:
+        return path.resolve().relative_to(Path.cwd().resolve())
+    except ValueError:
+        return path

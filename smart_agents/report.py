@@ -23,11 +23,15 @@ from smart_agents.files import atomic_write_text
 from smart_agents.resources import zoo_dir
 
 
-def collect_results(out: Path) -> dict[tuple[str, str], dict[int, float]]:
-    """{(task, method): {seed: normalized score}} from every results.json under ``out``."""
+def read_results(out: Path) -> list[dict[str, Any]]:
+    """Every cell's results.json payload under ``out``, in path order: the report's one read."""
+    return [json.loads(path.read_text()) for path in sorted(out.glob(f"*/*/seed*/{RESULTS}"))]
+
+
+def collect_results(results: list[dict[str, Any]]) -> dict[tuple[str, str], dict[int, float]]:
+    """{(task, method): {seed: normalized score}} from the cells' payloads (:func:`read_results`)."""
     scores: dict[tuple[str, str], dict[int, float]] = {}
-    for path in sorted(out.glob(f"*/*/seed*/{RESULTS}")):
-        payload = json.loads(path.read_text())
+    for payload in results:
         r = payload["results"][payload["method"]]
         scores.setdefault((payload["task"], payload["method"]), {})[int(payload["seed"])] = float(
             r["normalized_score"]
@@ -105,7 +109,8 @@ def _table(rows: list[dict[str, Any]], methods: list[str]) -> list[str]:
 def report(out: Path, cards: Path | None = None) -> Path | None:
     """Write ``paper_table.md``, ``paper_table.png`` and ``finetuning_curves.png`` from the
     results under ``out``; ``cards``: the data cards (default: the zoo's)."""
-    scores = collect_results(out)
+    results = read_results(out)
+    scores = collect_results(results)
     rows = summarize(scores)
     if not rows:
         return None
@@ -133,7 +138,7 @@ def report(out: Path, cards: Path | None = None) -> Path | None:
                 f"task-seed pairs), mean relative improvement {np.mean(rels):+.1%}"
             )
     lines += ["", "## Targets", "", *targets(rows, scores)]
-    lines += ["", "## Cells run", "", *coverage(scores, cell_minutes(out))]
+    lines += ["", "## Cells run", "", *coverage(scores, cell_minutes(results))]
     lines += [
         "",
         "## Data",
@@ -142,25 +147,24 @@ def report(out: Path, cards: Path | None = None) -> Path | None:
         "meta.json; the data cards in zoo/data/cards record the one they describe) and the "
         "precision they trained in (bf16 where the CPU computes it natively, else fp32).",
         "",
-        *data_versions(out, cards if cards is not None else zoo_dir() / "data" / "cards"),
+        *data_versions(results, cards if cards is not None else zoo_dir() / "data" / "cards"),
     ]
     path = out / "paper_table.md"
     atomic_write_text(path, "\n".join(lines) + "\n")
     plot_grid(rows, scores, out / "paper_table.png")
-    plot_curves(out, out / "finetuning_curves.png")
+    plot_curves(results, out / "finetuning_curves.png")
     return path
 
 
 NOT_RECORDED = "not recorded"  # cells made before results.json kept their data and precision
 
 
-def cell_minutes(out: Path) -> dict[str, dict[str, list[float]]]:
-    """{method: {precision: minutes of each finished cell under ``out``}}, training and
+def cell_minutes(results: list[dict[str, Any]]) -> dict[str, dict[str, list[float]]]:
+    """{method: {precision: minutes of each finished cell}}, training and
     evaluation: what the cells still to run will cost, apart for each precision, because a CPU
-    without native bf16 trains in fp32 at about half the speed."""
+    without native bf16 trains in fp32, more slowly."""
     minutes: dict[str, dict[str, list[float]]] = {}
-    for path in sorted(out.glob(f"*/*/seed*/{RESULTS}")):
-        payload = json.loads(path.read_text())
+    for payload in results:
         train_s = payload.get("train_wall_time_s")
         eval_s = payload["results"][payload["method"]].get("wall_time_s")
         if train_s is not None and eval_s is not None:
@@ -209,7 +213,7 @@ def coverage(
 DATA_CARD = {"bc": "expert-demos", "rtg": "sampled-replay"}
 
 
-def data_versions(out: Path, cards: Path) -> list[str]:
+def data_versions(results: list[dict[str, Any]], cards: Path) -> list[str]:
     """A table, per family, of how many cells learned from the data its committed card
     describes and how many from a copy made again elsewhere (the same command and seed on
     another CPU can give other floats, an expert's actions, hence other demonstrations), and
@@ -218,8 +222,7 @@ def data_versions(out: Path, cards: Path) -> list[str]:
     differ: dict[str, set[str]] = {}
     precisions: dict[str, Counter[str]] = {}
     made: dict[Path, str | None] = {}  # card -> the sha256 it records, each card read once
-    for path in sorted(out.glob(f"*/*/seed*/{RESULTS}")):
-        payload = json.loads(path.read_text())
+    for payload in results:
         family = METHODS[payload["method"]].family
         card = cards / f"{DATA_CARD[family]}-{payload['task']}.json"
         if card not in made:
@@ -365,14 +368,13 @@ def _mark_roles(ax, tasks: list[str]) -> None:
         )
 
 
-def plot_curves(out: Path, path: Path) -> Path | None:
+def plot_curves(results: list[dict[str, Any]], path: Path) -> Path | None:
     """Finetuning curves: each cell's validation loss (else its training loss) against the
     step, one panel per task, one colour per method, one line per seed."""
     from matplotlib.figure import Figure
 
     curves: dict[str, list[tuple[str, list[float], list[float]]]] = {}
-    for file in sorted(out.glob(f"*/*/seed*/{RESULTS}")):
-        payload = json.loads(file.read_text())
+    for payload in results:
         curve = payload.get("curve") or {}
         key = "val_loss" if curve.get("val_loss") else "loss"
         if curve.get(key):

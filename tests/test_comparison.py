@@ -37,6 +37,7 @@ from smart_agents.files import exclusive_lock
 from smart_agents.report import (
     CARD_SECTION,
     collect_results,
+    read_results,
     report,
     role_groups,
     summarize,
@@ -92,7 +93,7 @@ def test_report_gives_seed_means_and_the_improvement_over_scratch(tmp_path):
     _fake_result(tmp_path, "finger-spin", "bc-scratch", 0, 0.5, minutes=30.0)
     _fake_result(tmp_path, "finger-spin", "bc-smart-random", 1, 0.9)
     _fake_result(tmp_path, "finger-spin", "bc-smart-exploratory", 0, 0.4)
-    rows = {(r["task"], r["method"]): r for r in summarize(collect_results(tmp_path))}
+    rows = {(r["task"], r["method"]): r for r in summarize(collect_results(read_results(tmp_path)))}
     walker = rows[("walker-walk", "bc-smart-exploratory")]
     assert walker["mean"] == pytest.approx(0.6) and walker["seeds"] == [0, 1, 2]
     assert walker["relative_improvement"] == pytest.approx(0.2)
@@ -104,7 +105,7 @@ def test_report_gives_seed_means_and_the_improvement_over_scratch(tmp_path):
     _fake_result(tmp_path, "finger-spin", "bc-scratch", 1, 0.1)
     _fake_result(tmp_path, "cheetah-run", "bc-smart-exploratory", 0, 0.5)
     _fake_result(tmp_path, "cheetah-run", "bc-scratch", 1, 0.1)
-    rows = {(r["task"], r["method"]): r for r in summarize(collect_results(tmp_path))}
+    rows = {(r["task"], r["method"]): r for r in summarize(collect_results(read_results(tmp_path)))}
     assert rows[("finger-spin", "bc-smart-exploratory")]["relative_improvement"] == pytest.approx(
         -0.2
     )
@@ -133,12 +134,34 @@ def test_report_gives_seed_means_and_the_improvement_over_scratch(tmp_path):
     card = tmp_path / "zoo" / "smart-exploratory" / "README.md"
     card.parent.mkdir(parents=True)
     card.write_text("# smart-exploratory\n\n## Data\n\nsome data\n")
-    rows = summarize(collect_results(tmp_path))
+    rows = summarize(collect_results(read_results(tmp_path)))
     for _ in range(2):
         assert update_model_cards(rows, tmp_path / "zoo") == [card]
     text = card.read_text()
     assert text.count(CARD_SECTION) == 1 and "## Data\n\nsome data" in text
     assert "| walker-walk | 0.500 ± 0.082 | 0.600 ± 0.082 (+20%) |" in text
+
+
+def test_report_only_names_the_model_cards_it_rewrote_from_the_working_directory(
+    tmp_path, monkeypatch, capsys
+):
+    from smart_agents.cli import main
+
+    for seed in (0, 1):
+        _fake_result(tmp_path / "results", "walker-walk", "bc-scratch", seed, 0.4)
+        _fake_result(tmp_path / "results", "walker-walk", "bc-smart-exploratory", seed, 0.5)
+    card = tmp_path / "zoo" / "smart-exploratory" / "README.md"
+    card.parent.mkdir(parents=True)
+    card.write_text("# smart-exploratory\n")
+    monkeypatch.chdir(tmp_path)
+    zoo = str(tmp_path / "zoo")  # absolute, as the package zoo's is
+    assert main(["paper-table", "--out", "results", "--report-only", "--zoo", zoo]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines == [
+        "report: results/paper_table.md",
+        "model card: zoo/smart-exploratory/README.md",
+    ]
+    assert CARD_SECTION in card.read_text()
 
 
 def test_the_grid_goes_seed_by_seed_and_runs_baselines_only_on_their_tasks():
