@@ -349,7 +349,9 @@ def learn(run: Run, recipe: Recipe, grid_cfg: GridConfig, method: Method | None 
     if method.learner == "sac":
         from smart_agents.baselines.sb3 import POLICY_DIR, steps_in_dataset, train_sb3
 
-        train_sb3("sac", run.task, steps_in_dataset(dataset), seed=run.seed, out_dir=work)
+        # An hour or more on one core: it resumes from its last episode start.
+        steps = steps_in_dataset(dataset)
+        train_sb3("sac", run.task, steps, seed=run.seed, out_dir=work, resume=True)
         return work / POLICY_DIR
     start = start_checkpoint(method, run.task, grid_cfg)
     train = _train_config(run, recipe, work)

@@ -206,23 +206,30 @@ class _LossModule(nn.Module):
 # -- resumable state (safetensors + JSON: no pickle) ---------------------------------------
 
 
-def _optimizer_tensors(optimizer: torch.optim.Optimizer) -> tuple[dict[str, Tensor], dict]:
+def optimizer_tensors(
+    optimizer: torch.optim.Optimizer, prefix: str = "optimizer"
+) -> tuple[dict[str, Tensor], dict]:
+    """An optimizer's state as safetensors tensors (``<prefix>.<param>.<name>``) and its param
+    groups as JSON: :func:`load_optimizer` puts them back."""
     sd = optimizer.state_dict()
     tensors = {
-        f"optimizer.{idx}.{name}": value.detach().cpu().contiguous()
+        f"{prefix}.{idx}.{name}": value.detach().cpu().contiguous()
         for idx, state in sd["state"].items()
         for name, value in state.items()
     }
     return tensors, {"param_groups": sd["param_groups"]}
 
 
-def _load_optimizer(
-    optimizer: torch.optim.Optimizer, tensors: dict[str, Tensor], groups: dict
+def load_optimizer(
+    optimizer: torch.optim.Optimizer,
+    tensors: dict[str, Tensor],
+    groups: dict,
+    prefix: str = "optimizer",
 ) -> None:
     state: dict[int, dict[str, Tensor]] = {}
     for key, value in tensors.items():
-        if key.startswith("optimizer."):
-            _, idx, name = key.split(".", 2)
+        if key.startswith(f"{prefix}."):
+            idx, name = key[len(prefix) + 1 :].split(".", 1)
             state.setdefault(int(idx), {})[name] = value
     optimizer.load_state_dict({"state": state, "param_groups": groups["param_groups"]})
 
@@ -348,7 +355,7 @@ class Trainer:
                     for k, v in self.target_encoder.state_dict().items()
                 }
             )
-        opt, _ = _optimizer_tensors(self.optimizer)
+        opt, _ = optimizer_tensors(self.optimizer)
         tensors.update(opt)
         return tensors
 
@@ -371,7 +378,7 @@ class Trainer:
             save_file(self.state_tensors(), str(tmp / "state.safetensors"))
             if self._best_val_weights is not None:
                 save_file(self._best_val_weights, str(tmp / "best_val.safetensors"))
-            _, groups = _optimizer_tensors(self.optimizer)
+            _, groups = optimizer_tensors(self.optimizer)
             state = {
                 "step": self.step,
                 "best_val": self.best_val,
@@ -432,7 +439,7 @@ class Trainer:
                 {k[len("target.") :]: v for k, v in tensors.items() if k.startswith("target.")},
                 source,
             )
-        _load_optimizer(self.optimizer, tensors, state["optimizer"])
+        load_optimizer(self.optimizer, tensors, state["optimizer"])
         self.schedule.load_state_dict(state["schedule"])
         rng = load_file(str(folder / f"rng-rank{self.rank}.safetensors"))
         torch.set_rng_state(rng["torch"])

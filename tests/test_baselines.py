@@ -566,6 +566,54 @@ def test_sb3_cnn_policy_trains_saves_without_pickle_reloads_and_evaluates(tmp_pa
             load_sb3_policy(folder)
 
 
+def test_a_killed_sac_run_resumes_from_its_last_episode_start_and_ends_as_an_uninterrupted_one(
+    tmp_path, monkeypatch
+):
+    from smart_agents.baselines.sac_resume import ResumeCallback
+    from smart_agents.baselines.sb3 import train_sb3
+
+    # Two 250-step episodes; gradient steps from step 200, so the state saved at the second
+    # episode's start holds trained weights, Adam moments and a part-filled buffer.
+    kwargs = {"learning_starts": 200, "batch_size": 8}
+    common = dict(seed=0, image_size=S, algo_kwargs=kwargs, device="cpu", progress_bar=False)
+    whole = train_sb3("sac", "cartpole-balance", 500, out_dir=tmp_path / "whole", **common)
+
+    def killed_at_step_300(self):
+        if self.model.num_timesteps >= 300:
+            raise KeyboardInterrupt
+        return True
+
+    out = tmp_path / "resumed"
+    with monkeypatch.context() as m:
+        m.setattr(ResumeCallback, "_on_step", killed_at_step_300)
+        with pytest.raises(KeyboardInterrupt):
+            train_sb3("sac", "cartpole-balance", 500, out_dir=out, resume=True, **common)
+    state = json.loads((out / "resume" / "state.json").read_text())
+    assert state["num_timesteps"] == 250 and state["episode"] == 1
+    assert not list(out.glob("policy"))  # it did not finish
+
+    with pytest.raises(ValueError, match="total_steps: saved 500, now 750"):
+        train_sb3("sac", "cartpole-balance", 750, out_dir=out, resume=True, **common)
+    resumed = train_sb3("sac", "cartpole-balance", 500, out_dir=out, resume=True, **common)
+    assert resumed.num_timesteps == 500 and resumed._n_updates == whole._n_updates
+    ours, theirs = resumed.policy.state_dict(), whole.policy.state_dict()
+    assert ours.keys() == theirs.keys()
+    for key in ours:
+        torch.testing.assert_close(ours[key], theirs[key], rtol=0, atol=0, msg=key)
+    np.testing.assert_array_equal(
+        resumed.replay_buffer.observations, whole.replay_buffer.observations
+    )
+    # Each episode once in the training log, with the uninterrupted run's returns.
+    rows = [(out / "monitor.csv"), (tmp_path / "whole" / "monitor.csv")]
+    returns = [[line.split(",")[0] for line in p.read_text().splitlines()[2:]] for p in rows]
+    assert len(returns[0]) == 2 and returns[0] == returns[1]
+    config = json.loads((out / "policy" / "config.json").read_text())
+    assert config["training"]["num_timesteps"] == 500
+    # Resumed at its end, it trains nothing more and writes the same policy.
+    again = train_sb3("sac", "cartpole-balance", 500, out_dir=out, resume=True, **common)
+    torch.testing.assert_close(again.policy.state_dict(), ours, rtol=0, atol=0)
+
+
 def test_sb3_rejects_policy_kwargs_it_cannot_save(tmp_path):
     from smart_agents.baselines.sb3 import train_sb3
 

@@ -7,7 +7,8 @@
 - :mod:`~smart_agents.baselines.acl`: BERT-style random token masking with a contrastive loss,
   an objective on the Control Transformer.
 - :mod:`~smart_agents.baselines.sb3`: Stable-Baselines3 SAC and PPO with ``CnnPolicy``, trained
-  online on the same pixel envs.
+  online on the same pixel envs; :mod:`~smart_agents.baselines.sac_resume` keeps a SAC run's
+  whole learner state so that a killed run goes on where it stopped.
 - :mod:`~smart_agents.baselines.table`: the markdown comparison table of every method on a task.
 - :mod:`~smart_agents.baselines.cli`: ``smart-agents baseline ...``.
 

@@ -94,6 +94,11 @@ def add_baseline(subparsers) -> None:
     sb3.add_argument("--eval-episodes", type=int, default=50, help="0 skips the evaluation")
     sb3.add_argument("--eval-envs", type=int, default=None)
     sb3.add_argument("--quiet", action="store_true", help="no progress bar")
+    sb3.add_argument(
+        "--resume",
+        action="store_true",
+        help="SAC: save the learner at every episode start in OUT/resume and go on from it",
+    )
     sb3.set_defaults(func=cmd_sb3)
 
     ev = sub.add_parser(
@@ -190,6 +195,7 @@ def cmd_sb3(args) -> int:
         algo_kwargs=parse_overrides(args.algo_kwarg, "--algo-kwarg"),
         device=args.device,
         progress_bar=not args.quiet,
+        resume=args.resume,
     )
     folder = Path(args.out) / POLICY_DIR
     print(f"policy: {folder}")

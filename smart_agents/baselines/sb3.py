@@ -14,8 +14,9 @@ Control Transformers.
   transitions are big (84x84x3 bytes each), and DMC episodes only ever end by the time limit.
 - Saved without pickle: ``config.json`` (algorithm, policy class, its constructor arguments,
   spaces, env settings) + ``model.safetensors`` (``policy.state_dict()``) + ``README.md``.
-  :func:`load_sb3_policy` rebuilds the policy for evaluation (not to resume training: the
-  optimizer and replay buffer are not saved).
+  :func:`load_sb3_policy` rebuilds the policy for evaluation. Resuming SAC training needs the
+  learner's whole state, which ``train_sb3(resume=True)`` keeps apart
+  (:mod:`smart_agents.baselines.sac_resume`).
 """
 
 from __future__ import annotations
@@ -36,13 +37,21 @@ import torch
 from gymnasium import spaces
 from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.buffers import ReplayBuffer
-from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.common.vec_env import DummyVecEnv
 from tqdm.auto import tqdm
 
+from smart_agents.baselines.sac_resume import (
+    RESUME_DIR,
+    STATE_JSON,
+    EpisodeSeeds,
+    ResumeCallback,
+    load_state,
+    saved_state,
+)
 from smart_agents.catalog import TaskSpec, get_task
 from smart_agents.checkpoint import (
     COMMON_FIELDS,
@@ -155,9 +164,13 @@ def make_pixel_env(
     camera_id: int | None = None,
     action_repeat: int | None = None,
     monitor_file: str | os.PathLike | None = None,
+    seed: int | None = None,
+    append: bool = False,
 ) -> gym.Env:
     """The catalog task's pixel env (camera and action repeat from the catalog by default),
-    wrapped in SB3's ``Monitor`` (episode returns, optionally written to ``monitor_file``)."""
+    wrapped in SB3's ``Monitor`` (episode returns, optionally written to ``monitor_file``, or
+    added to it: ``append``); with ``seed``, episode k starts from env seed ``seed + k``
+    (:class:`~smart_agents.baselines.sac_resume.EpisodeSeeds`)."""
     import smart_agents  # noqa: F401  (registers the envs)
 
     spec = get_task(task)
@@ -168,7 +181,13 @@ def make_pixel_env(
         action_repeat=spec.action_repeat if action_repeat is None else action_repeat,
         preset=preset,
     )
-    return Monitor(env, filename=None if monitor_file is None else os.fspath(monitor_file))
+    if seed is not None:
+        env = EpisodeSeeds(env, seed)
+    return Monitor(
+        env,
+        filename=None if monitor_file is None else os.fspath(monitor_file),
+        override_existing=not append,
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -433,7 +452,10 @@ class TqdmCallback(BaseCallback):
         self.total, self.desc = total, desc
 
     def _on_training_start(self) -> None:
-        self.bar = tqdm(total=self.total, desc=self.desc, unit="step")
+        # A resumed run's bar starts where its state left off.
+        self.bar = tqdm(
+            total=self.total, initial=self.model.num_timesteps, desc=self.desc, unit="step"
+        )
 
     def _on_step(self) -> bool:
         self.bar.update(self.training_env.num_envs)
@@ -477,9 +499,14 @@ def train_sb3(
     device: str = "auto",
     progress_bar: bool = True,
     verbose: int = 0,
+    resume: bool = False,
 ):
     """Train SB3 ``algo`` ("sac" or "ppo") with ``CnnPolicy`` on ``task``'s pixel env for
     ``total_steps`` agent steps (after action repeat); returns the SB3 model.
+
+    Episode k of the run starts from env seed ``seed + k``. ``resume`` (SAC only): save the
+    learner at every episode start in ``out_dir/resume/`` and go on from the state there, if
+    any (:mod:`smart_agents.baselines.sac_resume`); the run ends as an uninterrupted one would.
 
     Writes ``out_dir/policy/`` (:func:`load_sb3_policy` reads it), ``out_dir/monitor.csv``
     (training episode returns) and ``out_dir/tb/`` (SB3's TensorBoard log). ``algo_kwargs``
@@ -490,15 +517,40 @@ def train_sb3(
     """
     if total_steps < 1:
         raise ValueError(f"total_steps must be >= 1, got {total_steps}")
+    if resume and algo != "sac":
+        raise ValueError(f"resume is for SAC (an off-policy learner), not {algo!r}")
     spec = get_task(task)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     kwargs = {**default_algo_kwargs(algo, total_steps, buffer_size), **(algo_kwargs or {})}
-    _encode(kwargs.get("policy_kwargs", {}), "policy_kwargs")  # fail before training, not after
+    # Checked before training, not after.
+    policy_kwargs = _encode(kwargs.get("policy_kwargs", {}), "policy_kwargs")
     render = {"image_size": int(image_size), "camera_id": spec.camera_id, "preset": preset}
+    recorded = {
+        k: (v.__name__ if isinstance(v, type) else v)
+        for k, v in kwargs.items()
+        if k != "policy_kwargs"
+    }
+    # What a resumed run must have been asked for too.
+    settings = {"algo": algo, "task": spec.name, "total_steps": int(total_steps), "seed": seed}
+    settings.update(render=render, algo_kwargs=recorded)
+    settings["policy_kwargs"] = policy_kwargs
+    state_dir = out / RESUME_DIR
+    saved = saved_state(state_dir) if resume else None
     monitor = out / "monitor.csv"
+    if saved is not None:  # the episodes after the saved state are run again
+        _keep_monitor_rows(monitor, json.loads((saved / STATE_JSON).read_text())["episode_num"])
     venv = DummyVecEnv(
-        [lambda: make_pixel_env(spec.name, image_size, preset, monitor_file=monitor)]
+        [
+            lambda: make_pixel_env(
+                spec.name,
+                image_size,
+                preset,
+                monitor_file=monitor,
+                seed=seed,
+                append=saved is not None,
+            )
+        ]
     )
     model = algorithm_class(algo)(
         POLICY,
@@ -509,16 +561,27 @@ def train_sb3(
         tensorboard_log=str(out / "tb"),
         **kwargs,
     )
-    callback = TqdmCallback(int(total_steps), f"{algo} {spec.name}") if progress_bar else None
+    wall_before = 0.0
+    if saved is not None:
+        state = load_state(model, saved, settings)
+        venv.env_method("start_at", int(state["episode"]))
+        wall_before = float(state["wall_time_s"])
+    callbacks: list[BaseCallback] = []
+    if progress_bar:
+        callbacks.append(TqdmCallback(int(total_steps), f"{algo} {spec.name}"))
+    if resume:
+        callbacks.append(ResumeCallback(state_dir, settings, wall_time_before=wall_before))
     t0 = time.perf_counter()
-    model.learn(total_timesteps=int(total_steps), callback=callback, tb_log_name=algo)
-    wall = time.perf_counter() - t0
+    left = int(total_steps) - model.num_timesteps
+    if left > 0:  # a resumed run whose state is its end has nothing left to train
+        model.learn(
+            total_timesteps=left,
+            callback=CallbackList(callbacks),
+            tb_log_name=algo,
+            reset_num_timesteps=saved is None,
+        )
+    wall = wall_before + time.perf_counter() - t0
     venv.close()
-    recorded = {
-        k: (v.__name__ if isinstance(v, type) else v)
-        for k, v in kwargs.items()
-        if k != "policy_kwargs"
-    }
     training = {
         "kind": f"sb3-{algo}",
         "total_steps": int(total_steps),
@@ -533,6 +596,14 @@ def train_sb3(
     title = f"SB3 {algo.upper()} {POLICY} on {spec.name}"
     save_sb3_policy(model.policy, out / POLICY_DIR, meta, sb3_model_card(meta, title))
     return model
+
+
+def _keep_monitor_rows(path: Path, episodes: int) -> None:
+    """Cut ``monitor.csv`` (a comment line, a header, a row per episode) to its first
+    ``episodes`` rows: the ones a saved state has seen."""
+    if path.is_file():
+        lines = path.read_text().splitlines(keepends=True)
+        path.write_text("".join(lines[: 2 + episodes]))
 
 
 def steps_in_dataset(path: str | os.PathLike) -> int:
