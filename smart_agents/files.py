@@ -113,6 +113,16 @@ def replace_dir(tmp: str | os.PathLike, final: str | os.PathLike) -> None:
         shutil.rmtree(old)
 
 
+def last_replaced(final: str | os.PathLike, marker: str) -> Path | None:
+    """The folder :func:`replace_dir` last swapped in for ``final`` (its ``marker`` file is
+    there): ``final``, or the old one a kill inside the swap left beside it; None if neither."""
+    final = Path(final)
+    for folder in (final, final.with_name(final.name + ".old")):
+        if (folder / marker).is_file():
+            return folder
+    return None
+
+
 def sha256_file(path: str | os.PathLike, *more: str | os.PathLike) -> str:
     """Hex sha256 of a file's bytes (of several files' bytes, concatenated in order)."""
     digest = hashlib.sha256()
@@ -146,6 +156,7 @@ __all__ = [
     "atomic_write_text",
     "fsync_dir",
     "json_differences",
+    "last_replaced",
     "replace_dir",
     "sha256_file",
 ]

@@ -56,7 +56,7 @@ from smart_agents.checkpoint import CheckpointMeta, load_state_dict_strict, save
 from smart_agents.data.action_space import ActionSpaceLayout
 from smart_agents.data.sampler import WindowDataset, collate, held_out_episodes
 from smart_agents.data.store import Dataset
-from smart_agents.files import atomic_write, json_differences, replace_dir
+from smart_agents.files import atomic_write, json_differences, last_replaced, replace_dir
 from smart_agents.model import ControlTransformer, dataclass_from_dict
 from smart_agents.objectives import MOMENTUM_TAU, make_momentum_encoder
 from smart_agents.precision import PRECISIONS, autocast_dtype
@@ -404,12 +404,9 @@ class Trainer:
 
     def load_resume(self) -> bool:
         """Restore the state written by ``save_resume``; False if there is none."""
-        folder = self.out / "resume"
-        if not (folder / "state.json").is_file():
-            # A kill inside replace_dir's swap leaves the previous state as resume.old.
-            folder = self.out / "resume.old"
-            if not (folder / "state.json").is_file():
-                return False
+        folder = last_replaced(self.out / "resume", "state.json")
+        if folder is None:
+            return False
         state = json.loads((folder / "state.json").read_text())
         if state["world_size"] != self.world_size:
             raise ValueError(

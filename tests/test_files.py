@@ -1,4 +1,4 @@
-"""Atomic writes, sha256 and JSON differences: never a half-written file, one digest for one or
+"""Atomic writes, folder swaps, sha256 and JSON differences: never a half-written file, one digest for one or
 several files, every differing field named."""
 
 import hashlib
@@ -11,6 +11,8 @@ from smart_agents.files import (
     atomic_write_json,
     exclusive_lock,
     json_differences,
+    last_replaced,
+    replace_dir,
     sha256_file,
 )
 
@@ -73,3 +75,17 @@ def test_json_differences_name_every_differing_leaf_by_its_path():
         "meta.b": (None, 1),
     }
     assert json_differences(saved, dict(saved)) == {}
+
+
+def test_a_folder_swap_killed_half_way_leaves_the_old_folder_as_the_last_whole_one(tmp_path):
+    final = tmp_path / "resume"
+    assert last_replaced(final, "state.json") is None
+    for version in ("1", "2"):
+        tmp = tmp_path / f"tmp{version}"
+        tmp.mkdir()
+        (tmp / "state.json").write_text(version)
+        replace_dir(tmp, final)
+    assert last_replaced(final, "state.json") == final
+    assert (final / "state.json").read_text() == "2" and not (tmp_path / "resume.old").exists()
+    final.rename(tmp_path / "resume.old")  # killed between replace_dir's two renames
+    assert last_replaced(final, "state.json") == tmp_path / "resume.old"

@@ -30,7 +30,7 @@ from safetensors.torch import load_file, save_file
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback
 
-from smart_agents.files import json_differences, replace_dir
+from smart_agents.files import json_differences, last_replaced, replace_dir
 from smart_agents.train import load_optimizer, optimizer_tensors
 
 RESUME_DIR = "resume"  # inside train_sb3's out_dir
@@ -139,12 +139,8 @@ def _to_tuple(value: Any) -> Any:
 
 
 def saved_state(folder: Path) -> Path | None:
-    """The folder holding the last whole state: ``folder``, or the old one a kill inside
-    :func:`~smart_agents.files.replace_dir`'s swap left beside it; None when there is none."""
-    for candidate in (folder, folder.with_name(folder.name + ".old")):
-        if (candidate / STATE_JSON).is_file():
-            return candidate
-    return None
+    """Where the last whole state :func:`save_state` wrote to ``folder`` is; None if none."""
+    return last_replaced(folder, STATE_JSON)
 
 
 def load_state(model: SAC, folder: Path, settings: dict[str, Any]) -> dict[str, Any]:
