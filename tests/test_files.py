@@ -1,5 +1,5 @@
-"""Atomic writes, folder swaps, sha256 and JSON differences: never a half-written file, one digest for one or
-several files, every differing field named."""
+"""Atomic writes, folder swaps, sha256 and JSON differences: never a half-written file or
+folder, one digest for one or several files, every differing field named."""
 
 import hashlib
 
