@@ -103,6 +103,12 @@ def _table(rows: list[dict[str, Any]], methods: list[str]) -> list[str]:
         values = [cell[(t, m)]["mean"] for t in tasks if (t, m) in cell]
         means.append(f"{np.mean(values):.3f} ({len(values)})" if values else "-")
     lines.append("| **mean (tasks)** | " + " | ".join(means) + " |")
+    # Methods run on some tasks only (the baselines' four) are compared on the tasks they share.
+    shared = [t for t in tasks if all((t, m) in cell for m in methods)]
+    if shared and len(shared) < len(tasks):
+        means = [f"{np.mean([cell[(t, m)]['mean'] for t in shared]):.3f}" for m in methods]
+        label = f"**mean ({len(shared)} task{'s' * (len(shared) > 1)} every column has)**"
+        lines.append(f"| {label} | " + " | ".join(means) + " |")
     return lines
 
 

@@ -142,6 +142,18 @@ def test_report_gives_seed_means_and_the_improvement_over_scratch(tmp_path):
     assert "| walker-walk | 0.500 ± 0.082 | 0.600 ± 0.082 (+20%) |" in text
 
 
+def test_methods_run_on_some_tasks_are_also_compared_on_the_tasks_every_column_has(tmp_path):
+    for task, scratch, dt in (("walker-walk", 0.2, 0.4), ("finger-spin", 0.6, None)):
+        _fake_result(tmp_path, task, "bc-scratch", 0, scratch)
+        if dt is not None:  # a baseline run on some tasks only
+            _fake_result(tmp_path, task, "bc-dt", 0, dt)
+    table = report(tmp_path).read_text()
+    assert "| **mean (tasks)** | 0.400 (2) | 0.400 (1) |" in table
+    assert "| **mean (1 task every column has)** | 0.200 | 0.400 |" in table
+    _fake_result(tmp_path, "finger-spin", "bc-dt", 0, 0.5)
+    assert "every column has" not in report(tmp_path).read_text()  # nothing more to say
+
+
 def test_report_only_names_the_model_cards_it_rewrote_from_the_working_directory(
     tmp_path, monkeypatch, capsys
 ):
