@@ -6,7 +6,9 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -558,13 +560,17 @@ def test_a_killed_grid_process_takes_its_workers_with_it(tmp_path, where):
         text=True,
     )
     worker = int(parent.stdout.readline())
-    assert _alive(worker)
-    parent.kill()  # SIGKILL: the grid process gets no chance to stop its workers itself
-    parent.wait()
-    deadline = time.time() + 30
-    while _alive(worker) and time.time() < deadline:
-        time.sleep(0.1)
-    assert not _alive(worker)
+    try:
+        assert _alive(worker)
+        parent.kill()  # SIGKILL: the grid process gets no chance to stop its workers itself
+        parent.wait()
+        deadline = time.time() + 30
+        while _alive(worker) and time.time() < deadline:
+            time.sleep(0.1)
+        assert not _alive(worker)
+    finally:  # a failing run leaves no orphan behind
+        if _alive(worker):
+            os.kill(worker, signal.SIGKILL)
 
 
 def test_the_bar_charts_group_the_tasks_as_the_paper_does():
