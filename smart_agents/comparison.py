@@ -233,6 +233,10 @@ def start_checkpoint(method: Method, task: str, grid_cfg: GridConfig) -> str | N
         return _pretrain_start(start, name, task, kept, grid_cfg)
 
 
+def _grid_start(run: Run) -> bool:
+    return METHODS[run.method].start in GRID_STARTS
+
+
 def _start_name(method: Method, task: str) -> str:
     return f"{method.start}-{task}" if GRID_STARTS[method.start].single_task else method.start
 
@@ -824,6 +828,7 @@ def cmd_paper_table(args) -> int:
             zoo=zoo,
         )
         runs = grid(args.tasks, args.methods, args.seeds)
+        print(_work_left(runs, grid_cfg, args.jobs), flush=True)
         if args.jobs > 1:
             left = run_grid_in_processes(runs, recipe, grid_cfg, args.jobs)
         else:
@@ -844,6 +849,30 @@ def cmd_paper_table(args) -> int:
         for card in update_model_cards(summarize(collect_results(read_results(out))), zoo):
             print(f"model card: {_shown(card)}")
     return 0
+
+
+def _work_left(runs: Sequence[Run], grid_cfg: GridConfig, jobs: int) -> str:
+    """One line: how many cells are left and about how long they take on this CPU."""
+    import torch
+
+    from smart_agents.precision import resolve_precision
+    from smart_agents.report import cell_minutes, hours_left, read_results
+
+    left = [run for run in runs if not (run.folder(grid_cfg.out) / RESULTS).is_file()]
+    if not left:
+        return f"{len(runs)} of {len(runs)} cells have results: nothing left to run"
+    precision = resolve_precision("auto", torch.device("cpu"))
+    hours, unknown = hours_left(left, cell_minutes(read_results(grid_cfg.out)), precision, jobs)
+    line = (
+        f"{len(left)} of {len(runs)} cells left: about {hours:.1f} h in {jobs} process(es) at "
+        f"the finished cells' median minutes ({precision} here)"
+    )
+    not_counted = [f"{unknown} cells of methods with none finished yet"] if unknown else []
+    starts = {_start_name(METHODS[r.method], r.task) for r in left if _grid_start(r)}
+    pretrained = [n for n in starts if not (_kept_start(n, grid_cfg) / CONFIG_NAME).is_file()]
+    if pretrained:
+        not_counted.append(f"the {len(pretrained)} start(s) the grid pretrains")
+    return line + (f", not counting {' or '.join(not_counted)}" if not_counted else "")
 
 
 def _shown(path: Path) -> Path:

@@ -180,6 +180,24 @@ def cell_minutes(results: list[dict[str, Any]]) -> dict[str, dict[str, list[floa
     return minutes
 
 
+def hours_left(
+    runs: Sequence[Any], minutes: dict[str, dict[str, list[float]]], precision: str, jobs: int
+) -> tuple[float, int]:
+    """About how many hours ``runs`` (the cells without results) take in ``jobs`` processes,
+    at their method's median minutes per finished cell in ``precision`` (else in any), and
+    how many of them have no such figure yet (a method none of whose cells has finished;
+    nor are the starts the grid pretrains counted)."""
+    total, unknown = 0.0, 0
+    for run in runs:
+        by_precision = minutes.get(run.method, {})
+        took = by_precision.get(precision) or [m for ms in by_precision.values() for m in ms]
+        if took:
+            total += float(np.median(took))
+        else:
+            unknown += 1
+    return total / 60 / max(1, jobs), unknown
+
+
 def seed_wins(scores: dict[tuple[str, str], dict[int, float]], method: str) -> tuple[int, int]:
     """On how many (task, seed) pairs ``method`` scores above its family's Scratch, of the
     pairs both have: how often it wins, beside by how much on average."""

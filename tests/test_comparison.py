@@ -156,6 +156,30 @@ def test_methods_run_on_some_tasks_are_also_compared_on_the_tasks_every_column_h
     assert "every column has" not in report(tmp_path).read_text()  # nothing more to say
 
 
+def test_the_grid_says_how_long_its_cells_left_take_at_the_finished_ones_median(tmp_path):
+    from smart_agents.comparison import _work_left
+    from smart_agents.report import hours_left
+
+    minutes = {"bc-scratch": {"fp32": [20.0, 30.0, 100.0], "bf16": [10.0]}, "rtg-scratch": {}}
+    left = [Run("walker-walk", "bc-scratch", 2), Run("finger-spin", "bc-scratch", 2)]
+    # The median in this CPU's precision, else in any; two processes share the work.
+    assert hours_left(left, minutes, "fp32", jobs=2) == (0.5, 0)
+    assert hours_left(left, minutes, "bf16", jobs=1) == (pytest.approx(20 / 60), 0)
+    assert hours_left(left, {"bc-scratch": {"bf16": [10.0, 20.0]}}, "fp32", 1)[0] == 0.5
+    assert hours_left([Run("walker-walk", "rtg-scratch", 0)], minutes, "fp32", 1) == (0.0, 1)
+
+    cfg = _tiny_grid(tmp_path)
+    _fake_result(cfg.out, "walker-walk", "bc-scratch", 0, 0.4, minutes=30.0)
+    runs = grid(["walker-walk", "finger-spin"], ["bc-scratch", "bc-dt"], [0])
+    line = _work_left(runs, cfg, jobs=1)
+    assert line.startswith("3 of 4 cells left: about 0.5 h in 1 process(es)")
+    assert line.endswith(
+        "not counting 2 cells of methods with none finished yet or the 1 start(s) the grid "
+        "pretrains"
+    )
+    assert _work_left(runs[:1], cfg, jobs=1) == "1 of 1 cells have results: nothing left to run"
+
+
 def test_report_only_names_the_model_cards_it_rewrote_from_the_working_directory(
     tmp_path, monkeypatch, capsys
 ):
