@@ -6,13 +6,17 @@ task::
 
     results/<task>/<method>/seed<k>/results.json   50 fresh episodes of the *last* checkpoint
     results/pretrained/<name>/                     the baselines' starts the grid pretrains
+    results/pretrained/<name>.partial/             one's pretraining state, to move machines
     runs/paper-table/...                           training state (not committed)
 
 then regenerates ``results/paper_table.md`` and its figures from every ``results.json`` there
 (:mod:`smart_agents.report`).
 A killed cell leaves no ``results.json``, so the next invocation redoes it from its resume
 state (or from the start on a fresh machine). Processes can share a grid (``--jobs N`` starts N
-of them, each cell locked while it runs). The methods (:data:`METHODS`):
+of them, each cell locked while it runs). A start's pretraining can outlast a machine:
+``--save-state`` copies the resume state of each one in progress beside the results, and the
+grid on another machine goes on from there (:func:`save_partial_starts`). The methods
+(:data:`METHODS`):
 
 - ``bc-*``: BC on the task's 20 expert episodes (``DATA/demos/<task>``) from random weights
   (Scratch), a zoo checkpoint (``smart-exploratory``, ``smart-random``) or a baseline's
@@ -49,15 +53,19 @@ from typing import Any
 from smart_agents.catalog import PAPER_PRETRAIN_TASKS, PAPER_TASKS, get_task
 from smart_agents.checkpoint import CONFIG_NAME, read_config_json
 from smart_agents.data import layout
-from smart_agents.files import exclusive_lock, replace_dir, sha256_file
+from smart_agents.files import exclusive_lock, last_replaced, replace_dir, sha256_file
 
 RESULTS = "results.json"
 LOG = "log.txt"  # a side-by-side cell's output (run_side_by_side), in its training folder
 INTERRUPTED = 130  # the exit status of a worker whose cell a signal stopped (the CLI exits so too)
 PROGRESS_POLL_S = 2.0  # how often run_side_by_side's bars read their cells' logs
 PRETRAINED = "pretrained"  # under --out: the starts the grid pretrains, kept with the results
+PARTIAL = ".partial"  # suffix of a start's pretraining state saved beside them
+# What of a pretraining run's folder its resume needs (TensorBoard's files and last/ are remade).
+CARRIED = ("resume", "train_config.json", "*.csv")
 # The baselines' four tasks: one pretraining task, one unseen task, both unseen domains.
 BASELINE_TASKS = ("cartpole-swingup", "walker-walk", "pendulum-swingup", "finger-spin")
+SAVE_STATE_TRIES = 3  # copies of a start's state tried while its trainer may replace it
 EVAL_SEED = 100_000  # final evaluation episodes, apart from training's and validation's seeds
 LEARNERS = ("ct", "dt", "sac")
 
@@ -249,6 +257,69 @@ def _start_lock(name: str, grid_cfg: GridConfig) -> Path:
     return grid_cfg.runs / PRETRAINED / f"{name}.lock"
 
 
+def _partial_start(name: str, grid_cfg: GridConfig) -> Path:
+    return grid_cfg.out / PRETRAINED / f"{name}{PARTIAL}"
+
+
+def _pretraining_dir(name: str, grid_cfg: GridConfig) -> Path:
+    return grid_cfg.runs / PRETRAINED / name
+
+
+def _saved_step(run_dir: Path) -> int | None:
+    """The step a pretraining run's resume state holds, or None if it has none."""
+    folder = last_replaced(run_dir / "resume", "state.json")
+    return None if folder is None else int(json.loads((folder / "state.json").read_text())["step"])
+
+
+def _copy_state(source: Path, dest: Path) -> None:
+    """Copy what resuming ``source``'s run needs (:data:`CARRIED`) into a new folder ``dest``."""
+    resume = last_replaced(source / "resume", "state.json")
+    dest.mkdir(parents=True)
+    shutil.copytree(resume, dest / "resume")
+    for pattern in CARRIED[1:]:
+        for path in source.glob(pattern):
+            shutil.copy2(path, dest / path.name)
+
+
+def save_partial_starts(grid_cfg: GridConfig) -> list[tuple[str, int]]:
+    """Copy the resume state of every start being pretrained under ``grid_cfg.runs`` to
+    ``<out>/pretrained/<name>.partial/``, to commit or sync with the results: on a machine
+    without ``runs/``, the grid resumes the start from there. Returns (name, step) of each.
+    Safe while the grid runs: a state replaced during the copy is copied again."""
+    saved = []
+    root = grid_cfg.runs / PRETRAINED
+    for run_dir in sorted(p for p in root.glob("*") if p.is_dir()) if root.is_dir() else ():
+        name = run_dir.name
+        if (_kept_start(name, grid_cfg) / CONFIG_NAME).is_file() or _saved_step(run_dir) is None:
+            continue
+        partial = _partial_start(name, grid_cfg)
+        tmp = partial.with_name(partial.name + ".tmp")
+        for attempt in range(SAVE_STATE_TRIES):
+            shutil.rmtree(tmp, ignore_errors=True)
+            try:
+                _copy_state(run_dir, tmp)
+            except FileNotFoundError:  # the trainer swapped in a newer state meanwhile
+                if attempt == SAVE_STATE_TRIES - 1:
+                    raise
+                continue
+            break
+        replace_dir(tmp, partial)
+        saved.append((name, _saved_step(partial)))
+    return saved
+
+
+def _take_partial_start(name: str, grid_cfg: GridConfig) -> None:
+    """Seed a start's pretraining folder from its saved state when that is further along."""
+    partial, run_dir = _partial_start(name, grid_cfg), _pretraining_dir(name, grid_cfg)
+    saved = _saved_step(partial) if partial.is_dir() else None
+    here = _saved_step(run_dir) if run_dir.is_dir() else None
+    if saved is None or (here is not None and here >= saved):
+        return
+    shutil.rmtree(run_dir, ignore_errors=True)
+    _copy_state(partial, run_dir)
+    print(f"{name}: resuming its pretraining at step {saved} from {_shown(partial)}", flush=True)
+
+
 def start_in_progress(run: Run, grid_cfg: GridConfig) -> str | None:
     """The name of the cell's grid start when another process is pretraining it, else None."""
     method = METHODS[run.method]
@@ -278,9 +349,10 @@ def _pretrain_start(
         datasets, steps, weights = [single], steps // len(PAPER_PRETRAIN_TASKS), None
     else:
         datasets, weights = layout.pretraining_datasets(grid_cfg.data, "exploratory"), "paper"
+    _take_partial_start(name, grid_cfg)
     cfg = recipe_config(
         datasets,
-        grid_cfg.runs / PRETRAINED / name,
+        _pretraining_dir(name, grid_cfg),
         method=start.method,
         steps=steps,
         preset=grid_cfg.pretrain_preset or RECIPE_PRESET,
@@ -292,6 +364,7 @@ def _pretrain_start(
     shutil.rmtree(tmp, ignore_errors=True)
     shutil.copytree(last, tmp)
     replace_dir(tmp, kept)
+    shutil.rmtree(_partial_start(name, grid_cfg), ignore_errors=True)
     return str(kept)
 
 
@@ -794,6 +867,12 @@ def add_paper_table(subparsers) -> None:
     )
     p.add_argument("--report-only", action="store_true", help="only regenerate the report")
     p.add_argument(
+        "--save-state",
+        action="store_true",
+        help="only copy the state of each start being pretrained to OUT/pretrained/<name>.partial/ "
+        "(commit or sync it with the results; the grid elsewhere goes on from there)",
+    )
+    p.add_argument(
         "--zoo",
         default=None,
         help="where each task's smart-exploratory-bc-<task> goes (default: the package zoo)",
@@ -817,6 +896,14 @@ def cmd_paper_table(args) -> int:
     from smart_agents.resources import zoo_dir
 
     zoo = None if args.no_publish else Path(args.zoo or zoo_dir())
+    if args.save_state:
+        grid_cfg = GridConfig(Path(args.data), out, Path(args.runs))
+        saved = save_partial_starts(grid_cfg)
+        for name, step in saved:
+            print(f"{name}: state at step {step} in {_shown(_partial_start(name, grid_cfg))}")
+        if not saved:
+            print(f"no start is being pretrained under {args.runs}")
+        return 0
     if not args.report_only:
         recipe = recipe_from_args(args)
         grid_cfg = GridConfig(

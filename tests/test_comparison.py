@@ -420,6 +420,58 @@ def test_a_start_the_grid_pretrains_is_made_once_and_kept_with_the_results(tmp_p
     assert (cfg.out / "finetuning_curves.png").stat().st_size > 0
 
 
+def test_a_start_pretrained_partly_on_one_machine_goes_on_from_its_saved_state_on_another(
+    tmp_path, monkeypatch, capsys
+):
+    from smart_agents.cli import main
+    from smart_agents.comparison import PARTIAL, save_partial_starts, start_checkpoint
+    from smart_agents.train import Trainer
+
+    task, method = "cartpole-swingup", METHODS["bc-ct-single"]
+    name = f"ct-single-{task}"
+
+    def machine(root):  # pretraining resumes from its state every 3 of its 10 steps
+        cfg = dataclasses.replace(
+            _tiny_grid(root, pretrain_steps=50),
+            pretrain_overrides={"batch_size": 4, "checkpoint_every": 3, "log_every": 1, **QUICK},
+        )
+        write_synthetic(layout.single_task(cfg.data, task), task, [40, 40, 40], size=TINY)
+        return cfg
+
+    whole = machine(tmp_path / "whole")
+    expected = load_file(str(Path(start_checkpoint(method, task, whole)) / "model.safetensors"))
+
+    first = machine(tmp_path / "first")
+    should_stop = Trainer._should_stop
+
+    def stopped_at_step_7(self):  # as a SIGTERM there would: save, then stop
+        if self.step == 7:
+            self._stop_signal = signal.SIGTERM
+        return should_stop(self)
+
+    monkeypatch.setattr(Trainer, "_should_stop", stopped_at_step_7)
+    with pytest.raises(KeyboardInterrupt):
+        start_checkpoint(method, task, first)
+    monkeypatch.undo()
+    capsys.readouterr()
+    where = ["--out", str(first.out), "--runs", str(first.runs), "--data", str(first.data)]
+    assert main(["paper-table", *where, "--save-state"]) == 0
+    partial = first.out / PRETRAINED / f"{name}{PARTIAL}"
+    assert capsys.readouterr().out == f"{name}: state at step 7 in {partial}\n"
+
+    # Another machine: the results (with the saved state) and the data, no runs/.
+    second = machine(tmp_path / "second")
+    shutil.copytree(first.out, second.out)
+    kept = Path(start_checkpoint(method, task, second))
+    got = load_file(str(kept / "model.safetensors"))
+    assert got.keys() == expected.keys()
+    assert all(torch.equal(got[k], expected[k]) for k in expected)
+    steps = [row.split(",")[0] for row in (second.runs / PRETRAINED / name / "log.csv").open()]
+    assert steps[1:] == [str(float(s)) for s in range(1, 11)]  # the log is whole, each step once
+    assert not (second.out / PRETRAINED / f"{name}{PARTIAL}").exists()
+    assert partial.is_dir() and save_partial_starts(second) == []  # nothing left in progress
+
+
 def test_a_start_needs_its_data_and_says_which_command_makes_it(tmp_path):
     cfg = _tiny_grid(tmp_path)
     task = "walker-walk"
