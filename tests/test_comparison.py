@@ -497,6 +497,7 @@ def test_decision_transformer_and_online_sac_cells_run_end_to_end(tmp_path):
     assert sorted(pretrained["tasks"]) == sorted(PAPER_PRETRAIN_TASKS)
     sac = json.loads(Run(task, "sac-cnn", 0).folder(cfg.out).joinpath(RESULTS).read_text())
     assert sac["start"] is None and sac["results"]["sac-cnn"]["n_episodes"] == 1
+    assert dt["precision"] in ("bfloat16", "fp32") and sac["precision"] == "fp32"
     # The SAC cell kept its learner's state: a killed one goes on from its last episode start.
     state = cfg.runs / task / "sac-cnn" / "seed0" / "resume" / "state.json"
     assert json.loads(state.read_text())["num_timesteps"] == 80

@@ -590,6 +590,7 @@ def train_sb3(
         "algo_kwargs": recorded,
         "wall_time_s": round(wall, 1),
         "steps_per_s": round(model.num_timesteps / wall, 1) if wall > 0 else None,
+        "precision": "fp32",  # SB3 trains in float32 everywhere
         "stable_baselines3": stable_baselines3.__version__,
     }
     meta = policy_meta(model, spec.name, render, spec.action_repeat, training)
