@@ -287,8 +287,7 @@ def save_partial_starts(grid_cfg: GridConfig) -> list[tuple[str, int]]:
     without ``runs/``, the grid resumes the start from there. Returns (name, step) of each.
     Safe while the grid runs: a state replaced during the copy is copied again."""
     saved = []
-    root = grid_cfg.runs / PRETRAINED
-    for run_dir in sorted(p for p in root.glob("*") if p.is_dir()) if root.is_dir() else ():
+    for run_dir in sorted(p for p in (grid_cfg.runs / PRETRAINED).glob("*") if p.is_dir()):
         name = run_dir.name
         if (_kept_start(name, grid_cfg) / CONFIG_NAME).is_file() or _saved_step(run_dir) is None:
             continue
