@@ -949,13 +949,17 @@ def _work_left(runs: Sequence[Run], grid_cfg: GridConfig, jobs: int) -> str:
         return f"{len(runs)} of {len(runs)} cells have results: nothing left to run"
     precision = resolve_precision("auto", torch.device("cpu"))
     hours, unknown = hours_left(left, cell_minutes(read_results(grid_cfg.out)), precision, jobs)
-    line = (
-        f"{len(left)} of {len(runs)} cells left: about {hours:.1f} h in {jobs} process(es) at "
-        f"the finished cells' median minutes ({precision} here)"
-    )
-    not_counted = [f"{unknown} cells of methods with none finished yet"] if unknown else []
     starts = {_start_name(METHODS[r.method], r.task) for r in left if _grid_start(r)}
     pretrained = [n for n in starts if not (_kept_start(n, grid_cfg) / CONFIG_NAME).is_file()]
+    head = f"{len(left)} of {len(runs)} cells left"
+    if unknown == len(left):  # nothing to time them by: no estimate rather than "0.0 h"
+        line = f"{head}: no estimate yet, as none of their methods has a finished cell"
+        return line + (f"; the grid pretrains {len(pretrained)} start(s)" if pretrained else "")
+    line = (
+        f"{head}: about {hours:.1f} h in {jobs} process(es) at the finished cells' median "
+        f"minutes ({precision} here)"
+    )
+    not_counted = [f"{unknown} cells of methods with none finished yet"] if unknown else []
     if pretrained:
         not_counted.append(f"the {len(pretrained)} start(s) the grid pretrains")
     return line + (f", not counting {' or '.join(not_counted)}" if not_counted else "")

@@ -178,6 +178,11 @@ def test_the_grid_says_how_long_its_cells_left_take_at_the_finished_ones_median(
         "pretrains"
     )
     assert _work_left(runs[:1], cfg, jobs=1) == "1 of 1 cells have results: nothing left to run"
+    # No finished cell of any method left: no made-up "0.0 h".
+    assert _work_left(grid(["walker-walk"], ["bc-dt"], [0]), cfg, jobs=1) == (
+        "1 of 1 cells left: no estimate yet, as none of their methods has a finished cell; "
+        "the grid pretrains 1 start(s)"
+    )
 
 
 def test_report_only_names_the_model_cards_it_rewrote_from_the_working_directory(
