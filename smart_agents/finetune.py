@@ -29,6 +29,7 @@ from smart_agents.checkpoint import (
 )
 from smart_agents.data.action_space import ActionSpaceError, ActionSpaceLayout
 from smart_agents.data.store import DatasetError, open_dataset
+from smart_agents.encoder_health import check_encoder, sample_frames
 from smart_agents.model import ControlTransformer, ControlTransformerConfig
 from smart_agents.objectives import ObjectiveConfig, PolicyObjective, PretrainObjective
 from smart_agents.train import (
@@ -220,6 +221,8 @@ def finetune(
         spec,
         max_return=float(data.episode_returns.max()) if data.num_episodes else None,
     )
+    if init == "pretrained":
+        check_encoder(model.obs_tokenizer, sample_frames([data]), f"start {cfg.checkpoint}")
     facts = dataset_facts([data], layout)
     if cfg.freeze_encoder:
         new_action_space = start_meta is not None and layout != start_meta.action_layout

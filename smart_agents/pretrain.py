@@ -22,7 +22,8 @@ from typing import Any
 
 import torch
 
-from smart_agents.checkpoint import CheckpointMeta, model_card
+from smart_agents.checkpoint import CheckpointMeta, load_checkpoint, model_card
+from smart_agents.encoder_health import EncoderHealth, check_encoder, sample_frames
 from smart_agents.files import atomic_write_text
 from smart_agents.objectives import ObjectiveConfig, PretrainObjective
 from smart_agents.train import (
@@ -236,6 +237,9 @@ def pretrain(
     last = trainer.fit(resume=resume)
     if trainer.is_main:
         add_loss_curves(last, Path(train.out_dir))
+        trained, _ = load_checkpoint(last, meta_class=method.checkpoint)
+        health = check_encoder(trained.obs_tokenizer, sample_frames(data), f"pretrained {last}")
+        add_encoder_health(last, health)
     return last
 
 
@@ -265,6 +269,17 @@ def add_loss_curves(checkpoint: Path, run_dir: Path) -> Path | None:
     if "## Loss curves" not in text:
         atomic_write_text(card, text.rstrip("\n") + "\n" + "\n".join(lines) + "\n")
     return path
+
+
+def add_encoder_health(checkpoint: Path, health: EncoderHealth) -> None:
+    """Say in the model card what the frame encoder does with frames of its data."""
+    card = checkpoint / "README.md"
+    text = card.read_text() if card.is_file() else ""
+    if "## Frame encoder" not in text:
+        state = "dead: do not build on this checkpoint" if health.collapsed else "alive"
+        lines = ["", "## Frame encoder", "", f"{state.capitalize()}: {health.describe()} of its"]
+        lines += ["pretraining data (`smart_agents.encoder_health`).", ""]
+        atomic_write_text(card, text.rstrip("\n") + "\n" + "\n".join(lines))
 
 
 def pretrain_with(

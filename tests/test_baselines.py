@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
 
 import numpy as np
 import pytest
@@ -410,14 +411,34 @@ def test_acl_contrastive_loss_rewards_matching_the_own_position():
     assert torch.allclose(acl_contrastive_loss(scrambled, targets, chosen, 0.05), right, atol=1e-4)
 
 
+def test_acl_contrastive_loss_gives_a_constant_frame_token_nothing_below_chance():
+    # A dead frame encoder (every frame one token) must score chance, ln L, on frame positions
+    # whatever the transformer outputs: with actions among the negatives it scored ln L against
+    # the ln 2L of chance, which is how the first ACL start's encoder died.
+    B, L, d = 3, 5, 8
+    g = torch.Generator().manual_seed(0)
+    actions = torch.randn(B, L, d, generator=g)
+    chosen = torch.zeros(B, 2 * L, dtype=torch.bool)
+    chosen[:, 0::2] = True  # every frame position
+    constant = interleave(torch.ones(B, L, d), actions)
+    for hidden in (constant * 5.0, torch.randn(B, 2 * L, d, generator=g)):
+        loss = acl_contrastive_loss(hidden, constant, chosen, 0.1)
+        assert loss == pytest.approx(math.log(L), abs=1e-5)
+    # Frames that differ, predicted exactly, do beat chance.
+    distinct = interleave(torch.randn(B, L, d, generator=g), actions)
+    assert acl_contrastive_loss(distinct * 5.0, distinct, chosen, 0.1) < 0.5 * math.log(L)
+
+
 def test_acl_loss_falls_and_gradients_reach_both_tokenizers():
     torch.manual_seed(0)
     cfg = ControlTransformerConfig.preset("tiny", context_len=6, action_dim=3, dropout=0.0)
     model = ControlTransformer(cfg)
     g = torch.Generator().manual_seed(0)
     B, L = 6, 6
+    step = torch.arange(L).view(1, L, 1, 1, 1)
     batch = {
-        "obs": torch.randint(0, 256, (B, L, 3, S, S), dtype=torch.uint8, generator=g),
+        # A step's brightness tells its place in the window: a masked frame can be inferred.
+        "obs": (step * 40 + torch.randint(0, 30, (B, L, 3, S, S), generator=g)).to(torch.uint8),
         "actions": torch.rand(B, L, 3, generator=g) * 2 - 1,
         "timestep": torch.zeros(B, dtype=torch.long),
     }
@@ -441,7 +462,8 @@ def test_acl_loss_falls_and_gradients_reach_both_tokenizers():
         out["loss"].backward()
         opt.step()
         history.append(float(out["loss"].detach()))
-    assert np.mean(history[-5:]) < 0.5 * np.mean(history[:5])
+    # Below chance (ln L against the window's other frames or actions), not only below init.
+    assert np.mean(history[-5:]) < 0.85 * math.log(L) < np.mean(history[:5])
 
 
 def test_acl_pretraining_writes_a_control_transformer_checkpoint(datasets, tmp_path):

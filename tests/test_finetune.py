@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import importlib.util
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -368,3 +369,34 @@ def test_rtg_returns_are_scaled_by_the_tasks_expert_score():
     cfg = FinetuneConfig(task="hopper-hop", dataset="unused", method="rtg", model_preset="tiny")
     model, _, _, _ = build_model(cfg, {"image_size": 36, "camera_id": 0, "preset": "fast"}, 250)
     assert model.config.rtg_scale == 200.0
+
+
+def test_finetuning_from_a_dead_frame_encoder_warns(checkpoint, tmp_path):
+    from smart_agents.encoder_health import EncoderCollapseWarning
+
+    model, meta = load_checkpoint(checkpoint)
+    with torch.no_grad():  # no first-layer unit positive on any frame: every frame one token
+        model.obs_tokenizer.convs[0].weight.zero_()
+        model.obs_tokenizer.convs[0].bias.fill_(-0.1)
+    dead = save_checkpoint(tmp_path / "dead", model, meta)
+    data = write_synthetic(tmp_path / "d", "cartpole-balance", [40], size=SIZE)
+    cfg = FinetuneConfig(
+        task="cartpole-balance",
+        dataset=str(data),
+        checkpoint=str(dead),
+        eval_episodes=0,
+        train=_train(tmp_path / "run", steps=2),
+    )
+    with pytest.warns(EncoderCollapseWarning, match="the frame encoder is dead"):
+        finetune(cfg)
+    with warnings.catch_warnings():  # the live start it came from passes
+        warnings.simplefilter("error", EncoderCollapseWarning)
+        finetune(
+            FinetuneConfig(
+                **{
+                    **cfg.__dict__,
+                    "checkpoint": str(checkpoint),
+                    "train": _train(tmp_path / "run2", steps=2),
+                }
+            )
+        )

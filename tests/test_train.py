@@ -135,6 +135,8 @@ def test_pretrain_writes_a_loadable_checkpoint_and_moves_the_momentum_encoder(da
     assert meta.model.action_dim == 1 + 6 and meta.action_layout.dim == 7
     assert meta.render["image_size"] == SIZE
     assert meta.training["steps"] == 6
+    card = (last / "README.md").read_text()  # the frame encoder's health, measured on its data
+    assert "## Frame encoder" in card and "Alive: " in card and "of first-layer units" in card
     rows = _losses(tmp_path)
     assert [int(float(r["step"])) for r in rows] == list(range(1, 7))
     assert {"forward", "inverse", "masked_control", "loss", "k", "k_obs", "lr"} <= set(rows[0])

@@ -16,7 +16,14 @@ Each step of training, independently for every sample:
 3. run the non-causal (bidirectional) pass;
 4. InfoNCE: the output at each chosen position must be closer (cosine similarity over a
    temperature) to the *original* embedding of the token at that position than to the
-   embeddings of every other token of the window, which are the negatives.
+   embeddings of the window's other tokens of the same modality, which are the negatives.
+
+Why the negatives are of one modality: with every token of the window as a negative, telling
+frames from actions alone takes the loss from ln 2L to ln L, and a frame encoder that maps every
+frame to one embedding gets there. A start pretrained that way had a dead frame encoder (no
+first-layer unit positive on demonstration frames) with its loss flat at ln L. Against frames
+only, a constant frame embedding scores exactly chance, so the loss rewards only what tells one
+frame of the window from another.
 
 Contrastive targets: the online tokenizers' embeddings, not a momentum encoder's, with
 gradients flowing into them. ACL learns its representation through this one loss, as BERT
@@ -39,10 +46,10 @@ from pathlib import Path
 from typing import Any
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from smart_agents.model import ControlTransformer, dataclass_from_dict, noncausal_mask
+from smart_agents.objectives import contrastive_loss
 from smart_agents.pretrain import pretrain_with, register_method
 from smart_agents.train import TrainConfig
 
@@ -139,19 +146,21 @@ def corrupt_tokens(
 def acl_contrastive_loss(
     hidden: Tensor, targets: Tensor, chosen: Tensor, temperature: float
 ) -> Tensor:
-    """InfoNCE at each chosen position i of each window.
+    """InfoNCE at each chosen position i of each window, against its own modality.
 
+    ``hidden``, ``targets`` (B, 2L, d) and ``chosen`` (B, 2L) interleave o_1, a_1, ..., o_L, a_L.
     Positive: ``targets[b, i]`` (the original token embedding at i); negatives: the window's
-    other 2L - 1 token embeddings. Cosine similarity over ``temperature``; the mean over the
-    chosen positions.
+    other L - 1 token embeddings of the same modality (module docstring). Cosine similarity over
+    ``temperature``; the mean over the chosen positions. Chance is ln L.
     """
-    h = F.normalize(hidden.float(), dim=-1)
-    x = F.normalize(targets.float(), dim=-1)
-    logits = h @ x.transpose(1, 2) / temperature  # (B, 2L queries, 2L candidates)
-    labels = torch.arange(h.shape[1], device=h.device).expand(h.shape[0], -1)
-    ce = F.cross_entropy(logits.transpose(1, 2), labels, reduction="none")  # (B, 2L)
-    w = chosen.to(ce.dtype)
-    return (ce * w).sum() / w.sum().clamp(min=1.0)
+    return contrastive_loss(
+        hidden,
+        targets[:, 0::2],
+        targets[:, 1::2],
+        chosen[:, 0::2].float(),
+        chosen[:, 1::2].float(),
+        temperature,
+    )
 
 
 # --------------------------------------------------------------------------------------------

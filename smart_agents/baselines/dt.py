@@ -45,6 +45,7 @@ from smart_agents.checkpoint import (
     save_checkpoint,
 )
 from smart_agents.data.action_space import ActionSpaceError, ActionSpaceLayout
+from smart_agents.encoder_health import check_encoder, sample_frames
 from smart_agents.model import (
     INIT_STD,
     ActionTokenizer,
@@ -446,6 +447,7 @@ def finetune_dt(
     fresh: tuple[str, ...] = ()  # weights drawn here, which train at the full rate
     if checkpoint is not None:
         model, source = load_dt_checkpoint(checkpoint)
+        check_encoder(model.obs_tokenizer, sample_frames([data]), f"start {checkpoint}")
         try:
             source.action_layout.slice(spec.name)
             layout = source.action_layout
