@@ -274,14 +274,19 @@ def load_checkpoint(
     return model, meta
 
 
+USAGE_DOWNSTREAM_TASK = "walker-walk"  # the paper's unseen task the cards' examples use
+
+
 def _usage(meta: CheckpointMeta, name: str, module: str, policy_class: str, task_arg: str):
     """The card's usage example: act with a policy, finetune a pretrained body first."""
     if meta.needs_finetuning:
+        # A one-task body is finetuned on its own task; a multi-task one on an unseen task.
+        task = meta.tasks[0] if len(meta.tasks) == 1 else USAGE_DOWNSTREAM_TASK
         return [
             "A pretrained body has no policy head: finetune it on a task, then act.",
             "",
             "```bash",
-            f"smart-agents finetune walker-walk data/demos/walker-walk --checkpoint {name} "
+            f"smart-agents finetune {task} data/demos/{task} --checkpoint {name} "
             "--method bc --out runs/bc",
             "```",
         ]

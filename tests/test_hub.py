@@ -6,9 +6,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from checkpoint_helpers import IMAGE_SIZE, write_checkpoint
+from checkpoint_helpers import IMAGE_SIZE, tiny_model, write_checkpoint
 
 from smart_agents import hub, resources, zoo
+from smart_agents.checkpoint import model_card
 from smart_agents.hub import CheckpointNotFoundError
 from smart_agents.policy import SMARTPolicy
 from smart_agents.zoo import ZooError, ZooIntegrityError
@@ -325,3 +326,14 @@ def test_processes_registering_at_once_keep_every_entry(zoo_dir):
         assert p.exitcode == 0
     names = set(zoo.load_registry(zoo_dir))
     assert {f"copy-{i}" for i in range(40)} <= names and "tiny-bc" in names
+
+
+def test_a_body_cards_finetuning_example_uses_its_own_task_when_it_has_one():
+    _, single = tiny_model(tasks=("cartpole-swingup",), policy_head=None)
+    _, mixture = tiny_model(tasks=("cartpole-swingup", "walker-stand"), policy_head=None)
+    assert "finetune cartpole-swingup data/demos/cartpole-swingup --checkpoint ct" in model_card(
+        single, "ct"
+    )
+    assert "finetune walker-walk data/demos/walker-walk --checkpoint mix" in model_card(
+        mixture, "mix"
+    )
