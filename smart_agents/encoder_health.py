@@ -18,7 +18,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
 from smart_agents.model import ObservationTokenizer, prepare_frames
@@ -55,18 +54,15 @@ class EncoderHealth:
 
 @torch.no_grad()
 def encoder_health(tokenizer: ObservationTokenizer, frames: Tensor) -> EncoderHealth:
-    """Measure ``tokenizer`` on uint8 frames (N, C, H, W), N >= 2, in fp32 whatever its dtype."""
+    """Measure ``tokenizer`` (in its own dtype) on uint8 frames (N, C, H, W), N >= 2."""
     if frames.dtype != torch.uint8 or frames.dim() != 4 or frames.shape[0] < 2:
         raise ValueError(
             f"encoder_health needs uint8 frames (N >= 2, C, H, W), got {frames.dtype} "
             f"{tuple(frames.shape)}"
         )
-    device = next(tokenizer.parameters()).device
-    x = prepare_frames(frames.to(device)).float()
-    first = tokenizer.convs[0]
-    # The tokenizer folds the /255 of the pixels into its first kernel; so does this.
-    h = F.conv2d(x, first.weight.float() / 255.0, first.bias.float(), first.stride)
-    tokens = tokenizer(frames.to(device)).float()
+    frames = frames.to(next(tokenizer.parameters()).device)
+    h = tokenizer.first_layer(prepare_frames(frames))
+    tokens = tokenizer(frames).float()
     spread = (tokens - tokens.mean(0)).norm(dim=-1).mean() / tokens.norm(dim=-1).mean().clamp(
         min=1e-12
     )

@@ -224,11 +224,14 @@ class ObservationTokenizer(nn.Module):
         (N, C, H, W) -> (..., d)."""
         lead = frames.shape[:-3]
         x = prepare_frames(frames) if frames.dtype == torch.uint8 else frames
+        h = self.convs[2:](self.convs[1](self.first_layer(x))).flatten(1)
+        return torch.tanh(self.proj(h)).reshape(*lead, -1)
+
+    def first_layer(self, x: Tensor) -> Tensor:
+        """The first convolution's pre-activations of frames from :func:`prepare_frames`."""
         first = self.convs[0]
         # The /255 of the pixels is folded into the first kernel (see prepare_frames).
-        h = F.conv2d(x, first.weight.to(x.dtype) * (1.0 / 255.0), first.bias, first.stride)
-        h = self.convs[2:](self.convs[1](h)).flatten(1)
-        return torch.tanh(self.proj(h)).reshape(*lead, -1)
+        return F.conv2d(x, first.weight.to(x.dtype) * (1.0 / 255.0), first.bias, first.stride)
 
 
 def prepare_frames(frames: Tensor) -> Tensor:
