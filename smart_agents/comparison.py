@@ -337,13 +337,11 @@ def _pretrain_start(
     from smart_agents.pretrain import RECIPE_PRESET, RECIPE_STEPS, pretrain, recipe_config
 
     steps = grid_cfg.pretrain_steps or RECIPE_STEPS
+    missing = _start_data_missing(start, task, grid_cfg)
+    if missing is not None:
+        raise FileNotFoundError(missing)
     if start.single_task:
         single = layout.single_task(grid_cfg.data, task)
-        if not layout.is_finished(single):
-            raise FileNotFoundError(
-                f"{single}: no finished single-task Exploratory data (make it with "
-                f"`python examples/build_zoo.py --stages single --tasks {task}`)"
-            )
         # One task's data of the mixture's five: as many passes over it in a fifth the steps.
         datasets, steps, weights = [single], steps // len(PAPER_PRETRAIN_TASKS), None
     else:
@@ -365,6 +363,23 @@ def _pretrain_start(
     replace_dir(tmp, kept)
     shutil.rmtree(_partial_start(name, grid_cfg), ignore_errors=True)
     return str(kept)
+
+
+def _start_data_missing(start: GridStart, task: str, grid_cfg: GridConfig) -> str | None:
+    """The data a grid start pretrains on, with the command that makes it, if it is not made."""
+    if start.single_task:
+        single = layout.single_task(grid_cfg.data, task)
+        if layout.is_finished(single):
+            return None
+        return (
+            f"{single}: no finished single-task Exploratory data (make it with "
+            f"`python examples/build_zoo.py --stages single --tasks {task}`)"
+        )
+    try:
+        layout.pretraining_datasets(grid_cfg.data, "exploratory")
+    except FileNotFoundError as exc:
+        return str(exc)
+    return None
 
 
 def train_curve(run_dir: Path) -> dict[str, list[float]]:
@@ -413,6 +428,11 @@ def missing_input(run: Run, grid_cfg: GridConfig) -> str | None:
 
         if method.start not in registry.names():
             return f"the zoo checkpoint {method.start} (python examples/build_zoo.py --stages pretrain)"
+    if method.start in GRID_STARTS:
+        name = _start_name(method, run.task)
+        if not (_kept_start(name, grid_cfg) / "config.json").is_file():
+            # The start is pretrained by the first cell that needs it, from this data.
+            return _start_data_missing(GRID_STARTS[method.start], run.task, grid_cfg)
     return None
 
 

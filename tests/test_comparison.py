@@ -31,6 +31,7 @@ from smart_agents.comparison import (
     Recipe,
     Run,
     grid,
+    missing_input,
     run_grid,
     zoo_policy_name,
 )
@@ -360,6 +361,22 @@ def test_a_cell_whose_inputs_are_not_made_yet_waits_and_the_rest_run(tmp_path, c
     assert "waits for the zoo checkpoint smart-nowhere" in out
     done = [p.relative_to(cfg.out).parts[:2] for p in cfg.out.rglob(RESULTS)]
     assert done == [("cartpole-balance", "bc-scratch")]
+
+
+def test_a_cell_whose_start_is_not_pretrained_waits_for_the_starts_data(tmp_path):
+    task = "cartpole-swingup"
+    write_synthetic(tmp_path / "data" / "demos" / task, task, [40], size=84)
+    cfg = GridConfig(tmp_path / "data", tmp_path / "results", tmp_path / "runs")
+    single = cfg.data / "exploratory-single" / task
+    missing = missing_input(Run(task, "bc-ct-single", 0), cfg)
+    assert missing.startswith(f"{single}: no finished single-task Exploratory data")
+    missing = missing_input(Run(task, "bc-acl", 0), cfg)
+    assert missing.startswith("missing or unfinished exploratory datasets")
+    # Once the start is pretrained, its data is no longer needed.
+    kept = cfg.out / PRETRAINED / f"ct-single-{task}"
+    kept.mkdir(parents=True)
+    (kept / "config.json").write_text("{}")
+    assert missing_input(Run(task, "bc-ct-single", 0), cfg) is None
 
 
 def test_the_seed_0_pretrained_bc_cell_becomes_the_tasks_zoo_policy(tmp_path, monkeypatch):
