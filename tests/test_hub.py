@@ -9,6 +9,7 @@ import pytest
 from checkpoint_helpers import IMAGE_SIZE, tiny_model, write_checkpoint
 
 from smart_agents import hub, resources, zoo
+from smart_agents.catalog import PAPER_TASKS
 from smart_agents.checkpoint import model_card
 from smart_agents.hub import CheckpointNotFoundError
 from smart_agents.policy import SMARTPolicy
@@ -337,3 +338,22 @@ def test_a_body_cards_finetuning_example_uses_its_own_task_when_it_has_one():
     assert "finetune walker-walk data/demos/walker-walk --checkpoint mix" in model_card(
         mixture, "mix"
     )
+
+
+@pytest.mark.parametrize("task", PAPER_TASKS)
+def test_each_zoo_task_policy_acts_in_its_pixel_env(task):
+    """The grid's published policies: each loads by name, offline and hash-checked, and acts in
+    its own task's env."""
+    import gymnasium as gym
+
+    policy = SMARTPolicy.from_pretrained(f"smart-exploratory-bc-{task}")
+    assert policy.meta.tasks == [task] and policy.model.config.policy_head == "bc"
+    assert policy.task == task
+    env = gym.make(f"smart_agents/{task}-v0")
+    obs, _ = env.reset(seed=0)
+    for _ in range(3):
+        action, _ = policy.predict(obs)
+        assert env.action_space.contains(action)
+        obs, *_ = env.step(action)
+    env.close()
+    assert policy.num_envs == 1
