@@ -758,14 +758,15 @@ def _run_cell(
     if done.is_file():
         say(f"{label}: done")
         return "done"
-    missing = missing_input(run, grid_cfg)
-    if missing is not None:  # a later run of the same command picks it up
-        say(f"{label}: waits for {missing}")
-        return "waits"
+    # A start another process pretrains has its data there: ask again after the pass.
     start = start_in_progress(run, grid_cfg)
     if start is not None:
         say(f"{label}: its start {start} is being pretrained in another process")
         return "busy"
+    missing = missing_input(run, grid_cfg)
+    if missing is not None:  # a later run of the same command picks it up
+        say(f"{label}: waits for {missing}")
+        return "waits"
     t0 = time.perf_counter()
     with exclusive_lock(run.folder(grid_cfg.runs).with_suffix(".lock"), wait=False) as mine:
         if not mine or done.is_file():  # running, or finished meanwhile, in another process

@@ -494,14 +494,17 @@ def test_a_start_pretrained_partly_on_one_machine_goes_on_from_its_saved_state_o
     assert partial.is_dir() and save_partial_starts(second) == []  # nothing left in progress
 
 
-def test_a_start_needs_its_data_and_says_which_command_makes_it(tmp_path):
+def test_a_start_without_its_data_waits_and_says_which_command_makes_it(tmp_path, capsys):
     cfg = _tiny_grid(tmp_path)
     task = "walker-walk"
     write_synthetic(layout.downstream(cfg.data, "bc", task), task, [40, 40], size=TINY)
-    with pytest.raises(FileNotFoundError, match="build_zoo.py --stages single --tasks walker-walk"):
-        run_grid(grid([task], ["bc-ct-single"], [0]), Recipe(steps=1), cfg, progress=False)
-    with pytest.raises(FileNotFoundError, match="--stages exploratory"):
-        run_grid(grid([task], ["bc-acl"], [0]), Recipe(steps=1), cfg, progress=False)
+    runs = grid([task], ["bc-ct-single", "bc-acl"], [0])
+    assert run_grid(runs, Recipe(steps=1), cfg) == []  # the grid goes on, nothing pretrained
+    out = capsys.readouterr().out
+    assert "build_zoo.py --stages single --tasks walker-walk" in out
+    assert "--stages exploratory" in out
+    assert not [p for p in (cfg.runs / PRETRAINED).glob("*") if p.is_dir()]  # only locks
+    assert not list(cfg.out.rglob(RESULTS))
 
 
 def test_decision_transformer_and_online_sac_cells_run_end_to_end(tmp_path):
