@@ -430,7 +430,7 @@ def missing_input(run: Run, grid_cfg: GridConfig) -> str | None:
             return f"the zoo checkpoint {method.start} (python examples/build_zoo.py --stages pretrain)"
     if method.start in GRID_STARTS:
         name = _start_name(method, run.task)
-        if not (_kept_start(name, grid_cfg) / "config.json").is_file():
+        if not (_kept_start(name, grid_cfg) / CONFIG_NAME).is_file():
             # The start is pretrained by the first cell that needs it, from this data.
             return _start_data_missing(GRID_STARTS[method.start], run.task, grid_cfg)
     return None
