@@ -232,11 +232,11 @@ def start_checkpoint(method: Method, task: str, grid_cfg: GridConfig) -> str | N
     start = GRID_STARTS[method.start]
     name = _start_name(method, task)
     kept = _kept_start(name, grid_cfg)
-    if (kept / "config.json").is_file():
+    if _is_kept(name, grid_cfg):
         return str(kept)
     # Another process of the grid may be pretraining it: wait for it, then use its result.
     with exclusive_lock(_start_lock(name, grid_cfg)):
-        if (kept / "config.json").is_file():
+        if _is_kept(name, grid_cfg):
             return str(kept)
         return _pretrain_start(start, name, task, kept, grid_cfg)
 
@@ -251,6 +251,11 @@ def _start_name(method: Method, task: str) -> str:
 
 def _kept_start(name: str, grid_cfg: GridConfig) -> Path:
     return grid_cfg.out / PRETRAINED / name
+
+
+def _is_kept(name: str, grid_cfg: GridConfig) -> bool:
+    """Whether the start ``name`` is pretrained: its folder is moved into place only when whole."""
+    return (_kept_start(name, grid_cfg) / CONFIG_NAME).is_file()
 
 
 def _start_lock(name: str, grid_cfg: GridConfig) -> Path:
@@ -289,7 +294,7 @@ def save_partial_starts(grid_cfg: GridConfig) -> list[tuple[str, int]]:
     saved = []
     for run_dir in sorted(p for p in (grid_cfg.runs / PRETRAINED).glob("*") if p.is_dir()):
         name = run_dir.name
-        if (_kept_start(name, grid_cfg) / CONFIG_NAME).is_file() or _saved_step(run_dir) is None:
+        if _is_kept(name, grid_cfg) or _saved_step(run_dir) is None:
             continue
         partial = _partial_start(name, grid_cfg)
         tmp = partial.with_name(partial.name + ".tmp")
@@ -325,7 +330,7 @@ def start_in_progress(run: Run, grid_cfg: GridConfig) -> str | None:
     if method.start not in GRID_STARTS:
         return None
     name = _start_name(method, run.task)
-    if (_kept_start(name, grid_cfg) / "config.json").is_file():
+    if _is_kept(name, grid_cfg):
         return None
     with exclusive_lock(_start_lock(name, grid_cfg), wait=False) as free:
         return None if free else name
@@ -430,7 +435,7 @@ def missing_input(run: Run, grid_cfg: GridConfig) -> str | None:
             return f"the zoo checkpoint {method.start} (python examples/build_zoo.py --stages pretrain)"
     if method.start in GRID_STARTS:
         name = _start_name(method, run.task)
-        if not (_kept_start(name, grid_cfg) / CONFIG_NAME).is_file():
+        if not _is_kept(name, grid_cfg):
             # The start is pretrained by the first cell that needs it, from this data.
             return _start_data_missing(GRID_STARTS[method.start], run.task, grid_cfg)
     return None
@@ -971,7 +976,7 @@ def _work_left(runs: Sequence[Run], grid_cfg: GridConfig, jobs: int) -> str:
     precision = resolve_precision("auto", torch.device("cpu"))
     hours, unknown = hours_left(left, cell_minutes(read_results(grid_cfg.out)), precision, jobs)
     starts = {_start_name(METHODS[r.method], r.task) for r in left if _grid_start(r)}
-    pretrained = [n for n in starts if not (_kept_start(n, grid_cfg) / CONFIG_NAME).is_file()]
+    pretrained = [n for n in starts if not _is_kept(n, grid_cfg)]
     head = f"{len(left)} of {len(runs)} cells left"
     if unknown == len(left):  # nothing to time them by: no estimate rather than "0.0 h"
         line = f"{head}: no estimate yet, as none of their methods has a finished cell"
