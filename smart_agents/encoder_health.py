@@ -6,7 +6,7 @@ to the same token, and the loss curve looks like a plateau rather than a failure
 to the ACL baseline's first start (see :mod:`smart_agents.baselines.acl`), and nothing in the
 losses said so; finetuning from such a start is finetuning from a body that sees nothing.
 
-:func:`encoder_health` measures two things on a handful of real frames, and
+:func:`encoder_health` measures two things on a few hundred real frames, and
 :func:`check_encoder` warns when either says the encoder is dead. Pretraining checks its
 result on its own data, finetuning checks the start it loads on the task's frames.
 """
@@ -26,7 +26,8 @@ from smart_agents.model import ObservationTokenizer, prepare_frames
 # 0.81-0.90; the dead ACL start: 0% and 0.0000. The thresholds sit far below the healthy ones.
 MIN_ACTIVE_UNITS = 0.01
 MIN_TOKEN_SPREAD = 0.01
-FRAMES_PER_DATASET = 32  # frames :func:`sample_frames` takes from each dataset's first episode
+NUM_FRAMES = 320  # frames :func:`sample_frames` takes in all, shared out over the datasets
+FRAMES_PER_EPISODE = 32  # at most this many from one episode, so one run of frames cannot dominate
 
 
 class EncoderCollapseWarning(UserWarning):
@@ -69,13 +70,23 @@ def encoder_health(tokenizer: ObservationTokenizer, frames: Tensor) -> EncoderHe
     return EncoderHealth(float((h > 0).float().mean()), float(spread), int(frames.shape[0]))
 
 
-def sample_frames(datasets: Sequence, per_dataset: int = FRAMES_PER_DATASET) -> Tensor:
-    """``per_dataset`` frames evenly spaced over each opened dataset's first episode."""
+def sample_frames(datasets: Sequence, total: int = NUM_FRAMES) -> Tensor:
+    """About ``total`` frames shared out evenly over the opened datasets; each dataset's share
+    is spread over its first episodes, at most :data:`FRAMES_PER_EPISODE` evenly spaced frames
+    from each. A pooled start and a single-task start are then measured on as many frames."""
+    if not datasets or total < 2:
+        raise ValueError(
+            f"sample_frames needs a dataset and total >= 2, got {len(datasets)}, {total}"
+        )
+    share = max(2, total // len(datasets))
     parts = []
     for data in datasets:
-        frames = data.episode(0)["frames"]
-        stride = max(1, len(frames) // per_dataset)
-        parts.append(torch.from_numpy(frames[::stride][:per_dataset].copy()))
+        episodes = min(data.num_episodes, -(-share // FRAMES_PER_EPISODE))
+        for index in range(episodes):
+            want = share // episodes + (index < share % episodes)
+            frames = data.episode(index)["frames"]
+            stride = max(1, len(frames) // want)
+            parts.append(torch.from_numpy(frames[::stride][:want].copy()))
     return torch.cat(parts)
 
 

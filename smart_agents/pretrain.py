@@ -244,6 +244,7 @@ def pretrain(
 
 
 LOSS_CURVES = "loss_curves.png"
+ENCODER_SECTION = "## Frame encoder"
 
 
 def add_loss_curves(checkpoint: Path, run_dir: Path) -> Path | None:
@@ -272,14 +273,16 @@ def add_loss_curves(checkpoint: Path, run_dir: Path) -> Path | None:
 
 
 def add_encoder_health(checkpoint: Path, health: EncoderHealth) -> None:
-    """Say in the model card what the frame encoder does with frames of its data."""
+    """Say in the model card what the frame encoder does with frames of its data; a new
+    measurement replaces the card's earlier one."""
     card = checkpoint / "README.md"
     text = card.read_text() if card.is_file() else ""
-    if "## Frame encoder" not in text:
-        state = "dead: do not build on this checkpoint" if health.collapsed else "alive"
-        lines = ["", "## Frame encoder", "", f"{state.capitalize()}: {health.describe()} of its"]
-        lines += ["pretraining data (`smart_agents.encoder_health`).", ""]
-        atomic_write_text(card, text.rstrip("\n") + "\n" + "\n".join(lines))
+    head, _, rest = text.partition(ENCODER_SECTION)
+    tail = rest[rest.find("\n## ") :] if "\n## " in rest else ""
+    state = "dead: do not build on this checkpoint" if health.collapsed else "alive"
+    lines = ["", ENCODER_SECTION, "", f"{state.capitalize()}: {health.describe()} of its"]
+    lines += ["pretraining data (`smart_agents.encoder_health`).", ""]
+    atomic_write_text(card, head.rstrip("\n") + "\n" + "\n".join(lines) + tail)
 
 
 def pretrain_with(

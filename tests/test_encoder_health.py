@@ -11,11 +11,14 @@ from data_helpers import write_synthetic
 
 from smart_agents.data.store import open_dataset
 from smart_agents.encoder_health import (
+    FRAMES_PER_EPISODE,
     EncoderCollapseWarning,
+    EncoderHealth,
     check_encoder,
     encoder_health,
     sample_frames,
 )
+from smart_agents.pretrain import add_encoder_health
 
 
 def _frames(n: int = 16) -> torch.Tensor:
@@ -56,14 +59,33 @@ def test_encoder_health_needs_several_uint8_frames():
         encoder_health(tokenizer, _frames(1))
 
 
-def test_sample_frames_spreads_over_each_datasets_first_episode(tmp_path):
+def test_sample_frames_shares_out_over_datasets_and_episodes(tmp_path):
     paths = [
         write_synthetic(tmp_path / "a", "cartpole-swingup", [40, 30], size=IMAGE_SIZE),
         write_synthetic(tmp_path / "b", "walker-walk", [10], size=IMAGE_SIZE),
     ]
     data = [open_dataset(p) for p in paths]
-    frames = sample_frames(data, per_dataset=8)
+    frames = sample_frames(data, total=16)
     first = torch.from_numpy(data[0].episode(0)["frames"].copy())
     assert frames.dtype == torch.uint8 and frames.shape[0] == 8 + 8
     assert torch.equal(frames[:8], first[::5][:8])
     assert torch.equal(frames[8:], torch.from_numpy(data[1].episode(0)["frames"][:8].copy()))
+    # One dataset alone gets the whole budget, spread over episodes once one cannot hold it.
+    alone = sample_frames(data[:1], total=2 * FRAMES_PER_EPISODE)
+    episodes = [torch.from_numpy(data[0].episode(i)["frames"].copy()) for i in range(2)]
+    assert alone.shape[0] == 32 + 30  # an episode gives its share, or all it has
+    assert torch.equal(alone[:32], episodes[0][:32]) and torch.equal(alone[32:], episodes[1])
+    with pytest.raises(ValueError, match="total >= 2"):
+        sample_frames(data, total=1)
+
+
+def test_a_new_measurement_replaces_the_cards_earlier_one(tmp_path):
+    (tmp_path / "README.md").write_text(
+        "# start\n\n## Frame encoder\n\nold\n\n## Loss curves\n\nx\n"
+    )
+    add_encoder_health(tmp_path, EncoderHealth(0.5, 0.8, 320))
+    add_encoder_health(tmp_path, EncoderHealth(0.0, 0.0, 320))
+    card = (tmp_path / "README.md").read_text()
+    assert card.count("## Frame encoder") == 1 and "old" not in card
+    assert "Dead: do not build on this checkpoint: 0% of first-layer units" in card
+    assert card.startswith("# start\n") and card.endswith("## Loss curves\n\nx\n")
