@@ -22,8 +22,8 @@ from torch import Tensor
 
 from smart_agents.model import ObservationTokenizer, prepare_frames
 
-# Healthy encoders measured here: 46-76% of first-layer units active and a token spread of
-# 0.81-0.90; the dead ACL start: 0% and 0.0000. The thresholds sit far below the healthy ones.
+# Healthy encoders measured here: 20-77% of first-layer units active and a token spread of
+# 0.72-0.93; the dead ACL start: 0% and 0.0000. The thresholds sit far below the healthy ones.
 MIN_ACTIVE_UNITS = 0.01
 MIN_TOKEN_SPREAD = 0.01
 NUM_FRAMES = 320  # frames :func:`sample_frames` takes in all, shared out over the datasets
