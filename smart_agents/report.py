@@ -121,12 +121,13 @@ def report(out: Path, cards: Path | None = None) -> Path | None:
     if not rows:
         return None
     methods = _ordered((r["method"] for r in rows), list(METHODS))
+    partial = any(len(r["seeds"]) < len(GRID_SEEDS) for r in rows)
     lines = [
         "# The comparison",
         "",
         "Normalised score (return / the catalog's expert score) of the last checkpoint over "
         "50 fresh episodes: mean ± std over seeds (relative improvement over the family's "
-        "Scratch). [n]: only n seeds so far. Made by `smart-agents paper-table`.",
+        f"Scratch).{' [n]: only n seeds so far.' * partial} Made by `smart-agents paper-table`.",
     ]
     for family, title in (("bc", "BC from 20 expert episodes"), ("rtg", "RTG from Sampled Replay")):
         columns = [m for m in methods if METHODS[m].family == family]

@@ -23,6 +23,7 @@ from smart_agents import SMARTPolicy
 from smart_agents import zoo as zoo_registry
 from smart_agents.catalog import PAPER_PRETRAIN_TASKS, PAPER_TASKS, get_task
 from smart_agents.comparison import (
+    GRID_SEEDS,
     METHODS,
     PRETRAINED,
     RESULTS,
@@ -155,6 +156,17 @@ def test_methods_run_on_some_tasks_are_also_compared_on_the_tasks_every_column_h
     assert "| **mean (1 task every column has)** | 0.200 | 0.400 |" in table
     _fake_result(tmp_path, "finger-spin", "bc-dt", 0, 0.5)
     assert "every column has" not in report(tmp_path).read_text()  # nothing more to say
+
+
+def test_the_report_explains_seed_counts_only_while_some_cell_lacks_seeds(tmp_path):
+    for seed in GRID_SEEDS:
+        _fake_result(tmp_path, "walker-walk", "bc-scratch", seed, 0.2)
+        _fake_result(tmp_path, "walker-walk", "bc-smart-exploratory", seed, 0.4)
+    table = report(tmp_path).read_text()
+    assert "seeds so far" not in table and "] |" not in table
+    shutil.rmtree(Run("walker-walk", "bc-scratch", GRID_SEEDS[-1]).folder(tmp_path))
+    table = report(tmp_path).read_text()
+    assert "[n]: only n seeds so far." in table and f"[{len(GRID_SEEDS) - 1}] |" in table
 
 
 def test_the_grid_says_how_long_its_cells_left_take_at_the_finished_ones_median(tmp_path):
