@@ -81,6 +81,11 @@ def _ordered(names, order: Sequence[str]) -> list[str]:
     return [n for n in order if n in names] + sorted(names - set(order))
 
 
+def _lacks_seeds(row: dict[str, Any]) -> bool:
+    """Whether a summary row has fewer seeds than the grid runs (marked [n] in the table)."""
+    return len(row["seeds"]) < len(GRID_SEEDS)
+
+
 def _table(rows: list[dict[str, Any]], methods: list[str]) -> list[str]:
     tasks = _ordered((r["task"] for r in rows), PAPER_TASKS)
     cell = {(r["task"], r["method"]): r for r in rows}
@@ -94,7 +99,7 @@ def _table(rows: list[dict[str, Any]], methods: list[str]) -> list[str]:
                 continue
             rel = r["relative_improvement"]
             extra = f" ({rel:+.0%})" if rel is not None else ""
-            n = f" [{len(r['seeds'])}]" if len(r["seeds"]) < len(GRID_SEEDS) else ""
+            n = f" [{len(r['seeds'])}]" if _lacks_seeds(r) else ""
             spread = f" ± {r['std']:.3f}" if len(r["seeds"]) > 1 else ""  # none from one seed
             cells.append(f"{r['mean']:.3f}{spread}{extra}{n}")
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
@@ -121,13 +126,14 @@ def report(out: Path, cards: Path | None = None) -> Path | None:
     if not rows:
         return None
     methods = _ordered((r["method"] for r in rows), list(METHODS))
-    partial = any(len(r["seeds"]) < len(GRID_SEEDS) for r in rows)
     lines = [
         "# The comparison",
         "",
         "Normalised score (return / the catalog's expert score) of the last checkpoint over "
         "50 fresh episodes: mean ± std over seeds (relative improvement over the family's "
-        f"Scratch).{' [n]: only n seeds so far.' * partial} Made by `smart-agents paper-table`.",
+        "Scratch)."
+        + (" [n]: only n seeds so far." if any(map(_lacks_seeds, rows)) else "")
+        + " Made by `smart-agents paper-table`.",
     ]
     for family, title in (("bc", "BC from 20 expert episodes"), ("rtg", "RTG from Sampled Replay")):
         columns = [m for m in methods if METHODS[m].family == family]
@@ -316,8 +322,8 @@ def targets(
         )
     if lines and len({r["task"] for r in rows}) < len(PAPER_TASKS):
         lines.append("- (the grid is not complete: win counts are scaled to the tasks so far)")
-    fewest = min((len(r["seeds"]) for r in rows), default=len(GRID_SEEDS))
-    if lines and fewest < len(GRID_SEEDS):
+    if lines and any(map(_lacks_seeds, rows)):
+        fewest = min(len(r["seeds"]) for r in rows)
         lines.append(
             f"- (some cells have only {fewest} of the {len(GRID_SEEDS)} seeds so far: the "
             "targets are judged on the means of all of them)"
