@@ -50,7 +50,7 @@ def main() -> None:
 
     import smart_agents  # noqa: F401  (registers the envs)
     from smart_agents.baselines.sb3 import default_algo_kwargs
-    from smart_agents.online import cpu_model
+    from smart_agents.provenance import cpu
     from smart_agents.sb3 import SMARTFeaturesExtractor
     from smart_agents.wrappers import SMARTFeatures
 
@@ -98,7 +98,7 @@ def main() -> None:
         "steps": args.steps,
         "cnn_steps": args.cnn_steps,
         "threads": torch.get_num_threads(),
-        "cpu": cpu_model(),
+        "cpu": cpu()["model"],
         "torch": torch.__version__,
     }
     print(json.dumps(result))

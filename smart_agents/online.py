@@ -38,9 +38,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import platform
 import shutil
-import subprocess
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -178,46 +176,17 @@ def episode_seeds(seed: int) -> dict[str, int]:
 # Provenance
 
 
-def cpu_model() -> str | None:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or None
-
-
-def git_commit() -> str | None:
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "HEAD"],
-            cwd=Path(__file__).resolve().parent,
-            capture_output=True,
-            text=True,
-            timeout=10,
-        )
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return out.stdout.strip() or None if out.returncode == 0 else None
-
-
 def provenance(features_precision: str | None) -> dict[str, Any]:
-    """Where and how a cell ran: compare figures only between equal CPUs and precisions."""
+    """Where and how a cell ran, the comparison's record plus what SB3 adds: compare figures
+    only between equal CPUs and precisions."""
     import stable_baselines3
 
-    from smart_agents.precision import cpu_supports_bf16
+    from smart_agents import provenance as record
 
     return {
-        "precision": "fp32",  # SB3 trains in float32
+        **record.provenance("fp32"),  # SB3 trains in float32
         "features_precision": features_precision,
-        "torch": torch.__version__,
         "stable_baselines3": stable_baselines3.__version__,
-        "cpu_model": cpu_model(),
-        "cpu_native_bf16": cpu_supports_bf16(),
-        "threads": torch.get_num_threads(),
-        "git_commit": git_commit(),
     }
 
 
@@ -675,7 +644,7 @@ def write_report(out: str | os.PathLike, grid: str | os.PathLike = "results") ->
         lines.append(f"Cell budgets: {', '.join(f'{b:,}' for b in budgets)} environment steps.")
     if whole:
         minutes = [r["train_wall_time_s"] / 60 for r in whole]
-        cpus = sorted({str(r["provenance"]["cpu_model"]) for r in whole})
+        cpus = sorted({str(r["provenance"]["cpu"]["model"]) for r in whole})
         lines.append(
             f"{len(whole)} whole cells; training minutes per cell {min(minutes):.1f}-"
             f"{max(minutes):.1f} (CPU: {', '.join(cpus)}; threads "

@@ -112,9 +112,8 @@ def test_a_killed_cell_resumes_and_ends_as_an_uninterrupted_one(tmp_path):
     assert all((weights[0][k] == weights[1][k]).all() for k in weights[0])
     assert not (cell.folder(tmp_path / "rb") / "resume").exists()  # the replay is dropped
     prov = whole["provenance"]
-    assert {"precision", "torch", "cpu_model", "cpu_native_bf16", "threads", "git_commit"} <= set(
-        prov
-    )
+    assert {"precision", "torch", "cpu", "threads", "commit", "stable_baselines3"} <= set(prov)
+    assert set(prov["cpu"]) == {"model", "native_bf16"}
     assert whole["steps_per_s"] > 0 and whole["train_wall_time_s"] > 0
     seeds = episode_seeds(0)
     assert whole["final"]["first_seed"] == seeds["final"] != whole["curve"][0]["first_seed"]
@@ -178,7 +177,7 @@ def _fake_result(task, arm, seed, final, curve=(100.0, 200.0)):
         ],
         "final": {"mean": final},
         "train_wall_time_s": 600.0,
-        "provenance": {"cpu_model": "test cpu", "threads": 1},
+        "provenance": {"cpu": {"model": "test cpu", "native_bf16": False}, "threads": 1},
     }
 
 
