@@ -13,7 +13,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-ROLES = ("pretrain", "unseen-task", "unseen-domain", "challenging", "dmc100k")
+ROLES = ("pretrain", "unseen-task", "unseen-domain", "new-domain", "challenging", "dmc100k")
 ENV_NAMESPACE = "smart_agents"
 ENV_VERSION = 0
 
@@ -31,6 +31,7 @@ class TaskSpec:
     action_repeat: int
     image_size: int
     expert_score: float | None = None
+    expert_source: str | None = None  # where a score the paper does not give comes from
 
     @property
     def env_id(self) -> str:
@@ -78,7 +79,8 @@ def get_task(name: str) -> TaskSpec:
 
 
 def normalized_score(name: str, episode_return: float) -> float:
-    """Return divided by the paper's expert score for the task (DESIGN.md)."""
+    """Return divided by the task's expert score: the paper's (DESIGN.md), else the published
+    one its catalog entry names (``expert_source``)."""
     spec = get_task(name)
     if spec.expert_score is None:
         raise ValueError(f"task {spec.name!r} has no expert score in the catalog")
@@ -93,3 +95,8 @@ PAPER_TASKS: tuple[str, ...] = (
     *task_names("unseen-task"),
     *task_names("unseen-domain"),
 )
+# Domains no pretraining data holds and the paper's grid never touched: candidates for the
+# comparison's three new unseen domains (comparison.spec.NEW_DOMAIN_EXPERT_FRACTION keeps them).
+NEW_DOMAIN_TASKS: tuple[str, ...] = tuple(task_names("new-domain"))
+# Every task the comparison may run, in the order its report lists them.
+COMPARISON_TASKS: tuple[str, ...] = (*PAPER_TASKS, *NEW_DOMAIN_TASKS)

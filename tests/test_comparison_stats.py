@@ -161,3 +161,93 @@ def test_the_data_table_counts_the_pairs_whose_arms_ran_differently(tmp_path):
     assert differing == (
         "Differing: bc-smart-exploratory finger-spin s0, bc-smart-exploratory walker-walk s1."
     )
+
+
+def _expert(experts, task, fraction, hours=1.5):
+    folder = experts / task
+    folder.mkdir(parents=True)
+    config = {
+        "task": task,
+        "trained": {"steps": 150_000, "seed": 0, "wall_time_s": hours * 3600},
+        "evaluation": {"return_mean": fraction * get_task(task).expert_score},
+    }
+    (folder / "expert.json").write_text(json.dumps(config))
+
+
+def test_a_new_domain_is_kept_by_its_expert_against_the_published_score(tmp_path):
+    from smart_agents.comparison.report import new_domain_candidates
+
+    _expert(tmp_path, "fish-swim", 0.3)
+    _expert(tmp_path, "reacher-hard", 0.9)
+    rows = {r["task"]: r for r in new_domain_candidates(tmp_path)}
+    assert rows["fish-swim"]["kept"] is False and rows["fish-swim"]["fraction"] == pytest.approx(
+        0.3
+    )
+    assert rows["reacher-hard"]["kept"] is True
+    assert rows["acrobot-swingup"]["kept"] is None  # no expert yet: neither kept nor dropped
+    assert all(get_task(t).expert_source for t in rows)
+
+
+def test_paper_table_skips_a_dropped_new_domain_in_one_line(tmp_path, capsys):
+    from smart_agents.comparison.cli import _kept_or_said_why
+
+    _expert(tmp_path, "fish-swim", 0.3)
+    assert not _kept_or_said_why("fish-swim", tmp_path)
+    line = capsys.readouterr().out.strip()
+    assert line.startswith("fish-swim: skipped") and "0.30 of the published 690.4" in line
+    assert "\n" not in line
+    assert _kept_or_said_why("acrobot-swingup", tmp_path)  # no expert yet: the grid says why
+    assert _kept_or_said_why("walker-walk", tmp_path)
+
+
+def test_the_new_domains_are_judged_apart_from_the_papers_ten(tmp_path):
+    out, experts = tmp_path / "results", tmp_path / "experts"
+    gains = {"fish-swim": 0.1, "reacher-hard": 0.2, "acrobot-swingup": -0.1}
+    for task, gain in gains.items():
+        _expert(experts, task, 0.8)
+        for seed in GRID_SEEDS:
+            _cell(out, task, "bc-scratch", seed, 0.3)
+            _cell(out, task, "bc-smart-exploratory", seed, 0.3 + gain)
+    for seed in GRID_SEEDS:
+        _cell(out, "walker-walk", "bc-scratch", seed, 0.3)
+        _cell(out, "walker-walk", "bc-smart-exploratory", seed, 0.6)
+    text = report(out, experts=experts).read_text()
+    paper = text.split("## BC from 20 expert episodes", 1)[1].split("##", 1)[0]
+    assert "walker-walk" in paper and "reacher-hard" not in paper
+    assert "beats Scratch on 1 of 1 tasks" in text  # the paper's count: walker-walk alone
+    new = text.split("## New unseen domains", 1)[1].split("\n## ", 1)[0]
+    assert "| reacher-hard | 981 | 784.8 | 0.80 | 150,000 (1.5) | kept |" in new
+    assert "| reacher-hard | 0.300 ± 0.000 | 0.500 ± 0.000 (+67%) |" in new
+    targets = text.split("## Targets", 1)[1]
+    assert (
+        "beats Scratch on at least 2 of 3 new unseen domains: beats it on 2 of 3 "
+        "(fish-swim, reacher-hard) (**met**)" in targets
+    )
+    # The statistics over tasks take every task with both starts' seeds: the ten's and these.
+    assert "(4 tasks × 3 seeds)" in text.split("## Statistics over tasks (rliable)", 1)[1]
+    assert (out / "performance_profiles.png").stat().st_size > 0
+
+
+def test_performance_profiles_take_the_tasks_every_start_has_every_seed_of():
+    from smart_agents.comparison.report import profile_panels
+
+    def payload(task, method, seed, score):
+        return {
+            "task": task,
+            "method": method,
+            "seed": seed,
+            "results": {method: _score(task, score)},
+        }
+
+    results = [
+        payload(task, method, seed, 0.5)
+        for task in ("walker-walk", "finger-spin")
+        for method in ("bc-scratch", "bc-smart-exploratory", "bc-smart-random")
+        for seed in GRID_SEEDS
+        if (task, method, seed) != ("finger-spin", "bc-smart-random", 2)
+    ]
+    panels = profile_panels(results)
+    assert list(panels) == ["BC (1 task × 3 seeds)"]  # finger-spin lacks a seed; no RTG
+    matrices = panels["BC (1 task × 3 seeds)"]
+    assert set(matrices) == {"bc-scratch", "bc-smart-exploratory", "bc-smart-random"}
+    assert all(m.shape == (len(GRID_SEEDS), 1) for m in matrices.values())

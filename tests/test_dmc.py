@@ -234,7 +234,7 @@ def test_users_mujoco_gl_wins():
 
 
 def test_catalog_normalized_score_and_roles():
-    assert len(catalog.tasks()) == 16
+    assert len(catalog.tasks()) == 18
     assert set(catalog.PAPER_PRETRAIN_TASKS) == {
         "cartpole-swingup",
         "hopper-hop",
@@ -244,8 +244,18 @@ def test_catalog_normalized_score_and_roles():
     }
     assert catalog.normalized_score("walker-walk", 475) == pytest.approx(0.5)
     with pytest.raises(ValueError, match="expert score"):
-        catalog.normalized_score("fish-swim", 10)
+        catalog.normalized_score("swimmer-swimmer6", 10)
     with pytest.raises(ValueError, match="unknown role"):
         catalog.tasks(role="bonus")
     dims = {t.domain: t.action_dim for t in catalog.tasks("pretrain")}
     assert sum(dims.values()) == 17
+
+
+def test_the_new_domains_are_ones_no_pretraining_data_or_grid_task_holds():
+    seen = {catalog.get_task(t).domain for t in catalog.PAPER_TASKS}
+    new = [catalog.get_task(t) for t in catalog.NEW_DOMAIN_TASKS]
+    assert len(new) >= 3 and not {t.domain for t in new} & seen
+    assert "ball_in_cup" not in {t.domain for t in new}  # reserved: never run or tuned on
+    # Each is normalised by the published score its entry names.
+    assert all(t.expert_score and t.expert_source for t in new)
+    assert catalog.COMPARISON_TASKS == (*catalog.PAPER_TASKS, *catalog.NEW_DOMAIN_TASKS)

@@ -282,8 +282,8 @@ def test_an_expert_missing_from_the_zoo_is_a_clear_error(tmp_path):
     from smart_agents.data import CollectConfig, collect
 
     with pytest.raises(FileNotFoundError, match="cartpole-balance"):  # lists the experts it has
-        # fish-swim is one of the challenging extras, for which the zoo trains no expert
-        collect(CollectConfig(task="fish-swim", kind="expert", steps=250), tmp_path / "d")
+        # swimmer-swimmer6 is one of the challenging extras, for which the zoo trains no expert
+        collect(CollectConfig(task="swimmer-swimmer6", kind="expert", steps=250), tmp_path / "d")
     assert not (tmp_path / "d").exists()
 
 
@@ -363,7 +363,7 @@ def test_rtg_returns_are_scaled_by_the_tasks_expert_score():
 
     assert rtg_scale_for(get_task("hopper-hop")) == 200.0  # its returns never reach 1000
     assert rtg_scale_for(get_task("cartpole-balance")) == 1000.0
-    no_score = get_task("fish-swim")
+    no_score = get_task("swimmer-swimmer6")
     assert no_score.expert_score is None
     assert rtg_scale_for(no_score, max_return=321.0) == 321.0
     cfg = FinetuneConfig(task="hopper-hop", dataset="unused", method="rtg", model_preset="tiny")

@@ -6,7 +6,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from smart_agents.arguments import task_name
-from smart_agents.catalog import PAPER_TASKS
+from smart_agents.catalog import NEW_DOMAIN_TASKS, PAPER_TASKS
 from smart_agents.comparison.results import RESULTS
 from smart_agents.comparison.run import run_grid, run_grid_in_processes, run_held_aside
 from smart_agents.comparison.spec import (
@@ -16,6 +16,8 @@ from smart_agents.comparison.spec import (
     CURVES,
     GRID_SEEDS,
     METHODS,
+    NEW_DOMAIN_EXPERT_FRACTION,
+    NEW_DOMAINS,
     GridConfig,
     Run,
     grid,
@@ -45,7 +47,8 @@ def add_paper_table(subparsers) -> None:
         nargs="+",
         type=task_name,
         default=list(PAPER_TASKS),
-        help="default: the paper's ten",
+        help="default: the paper's ten; the new unseen domains' candidates too: "
+        f"{', '.join(NEW_DOMAIN_TASKS)} (those whose experts are kept)",
     )
     p.add_argument(
         "--methods",
@@ -132,7 +135,8 @@ def cmd_paper_table(args) -> int:
         methods = args.methods or (
             list(CURVE_METHODS[:2]) if args.curves or args.held_aside else list(METHODS)
         )
-        runs = grid(args.tasks, methods, args.seeds, CURVE_STEPS if args.curves else None)
+        tasks = [t for t in args.tasks if _kept_or_said_why(t, zoo_dir() / "experts")]
+        runs = grid(tasks, methods, args.seeds, CURVE_STEPS if args.curves else None)
         if args.held_aside:
             for line in run_held_aside(runs, recipe, grid_cfg):
                 print(line, flush=True)
@@ -158,6 +162,23 @@ def cmd_paper_table(args) -> int:
         for card in update_model_cards(summarize(collect_results(read_results(out))), zoo):
             print(f"model card: {shown(card)}")
     return 0
+
+
+def _kept_or_said_why(task: str, experts: Path) -> bool:
+    """Whether the grid runs ``task``: a new-domain candidate whose expert fell short of the
+    published score is dropped, with one line saying so."""
+    from smart_agents.comparison.report import new_domain_candidates
+
+    for c in new_domain_candidates(experts):
+        if c["task"] == task and c["kept"] is False:
+            print(
+                f"{task}: skipped, a dropped new-domain candidate (its expert returns "
+                f"{c['fraction']:.2f} of the published {c['published']:g}, under "
+                f"{NEW_DOMAIN_EXPERT_FRACTION}, or {NEW_DOMAINS} others are kept)",
+                flush=True,
+            )
+            return False
+    return True
 
 
 def publish_to(zoo: str | None, package_zoo: Path) -> Path | None:

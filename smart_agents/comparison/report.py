@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from smart_agents import provenance as prov
-from smart_agents.catalog import PAPER_TASKS, get_task
+from smart_agents.catalog import COMPARISON_TASKS, NEW_DOMAIN_TASKS, PAPER_TASKS, get_task
 from smart_agents.comparison import stats
 from smart_agents.comparison.results import (
     NOT_RECORDED,
@@ -36,6 +36,8 @@ from smart_agents.comparison.spec import (
     HELD_ASIDE_EPISODES,
     HELD_ASIDE_SEED,
     METHODS,
+    NEW_DOMAIN_EXPERT_FRACTION,
+    NEW_DOMAINS,
     SCRATCH,
     grid,
 )
@@ -83,7 +85,7 @@ def _lacks_seeds(row: dict[str, Any]) -> bool:
 
 
 def _table(rows: list[dict[str, Any]], methods: list[str]) -> list[str]:
-    tasks = _ordered((r["task"] for r in rows), PAPER_TASKS)
+    tasks = _ordered((r["task"] for r in rows), COMPARISON_TASKS)
     cell = {(r["task"], r["method"]): r for r in rows}
     lines = ["| task | " + " | ".join(methods) + " |", "|---|" + "---:|" * len(methods)]
     for task in tasks:
@@ -113,15 +115,20 @@ def _table(rows: list[dict[str, Any]], methods: list[str]) -> list[str]:
     return lines
 
 
-def report(out: Path, cards: Path | None = None) -> Path | None:
-    """Write ``paper_table.md``, ``paper_table.png`` and ``finetuning_curves.png`` from the
-    results under ``out``; ``cards``: the data cards (default: the zoo's)."""
+def report(out: Path, cards: Path | None = None, experts: Path | None = None) -> Path | None:
+    """Write ``paper_table.md``, ``paper_table.png``, ``performance_profiles.png`` and
+    ``finetuning_curves.png`` (and ``learning_curves.png`` with curves) from the results under
+    ``out``; ``cards``: the data cards, ``experts``: the SAC experts (default: the zoo's)."""
     results = read_results(out)
     scores = collect_results(results)
     rows = summarize(scores)
     if not rows:
         return None
     methods = _ordered((r["method"] for r in rows), list(METHODS))
+    # The paper's tables and targets are its ten tasks'; the new domains have their section.
+    new_rows = [r for r in rows if r["task"] in NEW_DOMAIN_TASKS]
+    rows = [r for r in rows if r["task"] not in NEW_DOMAIN_TASKS]
+    paper_scores = {k: v for k, v in scores.items() if k[0] not in NEW_DOMAIN_TASKS}
     lines = [
         "# The comparison",
         "",
@@ -141,19 +148,33 @@ def report(out: Path, cards: Path | None = None) -> Path | None:
         rels = [x for x in rels if x is not None]
         if rels:
             wins = sum(x > 0 for x in rels)
-            won, pairs = seed_wins(scores, method)
+            won, pairs = seed_wins(paper_scores, method)
             lines.append(
                 f"- {method}: beats Scratch on {wins} of {len(rels)} tasks (on {won} of {pairs} "
                 f"task-seed pairs), mean relative improvement {np.mean(rels):+.1%}"
             )
     facts: dict[str, dict[str, Any]] = {}
     lines += ["", "## Statistics over tasks (rliable)", "", *statistics_section(results, facts)]
+    if plot_profiles(results, out / "performance_profiles.png") is not None:
+        lines += [
+            "",
+            "Performance profiles (the share of a start's runs above each score, bootstrap "
+            "bands): `performance_profiles.png`.",
+        ]
     curves = read_curves(out)
     if curves:
         lines += ["", "## Learning curves and each start at its own budget", ""]
         lines += curve_section(facts, results, curves, read_held_aside(out))
         plot_learning_curves(curves, results, out / "learning_curves.png")
-    lines += ["", "## Targets", "", *targets(rows, scores), *review_targets(facts, results, curves)]
+    experts = experts if experts is not None else zoo_dir() / "experts"
+    lines += ["", "## New unseen domains", "", *new_domain_section(facts, new_rows, experts)]
+    lines += [
+        "",
+        "## Targets",
+        "",
+        *targets(rows, paper_scores),
+        *review_targets(facts, results, curves),
+    ]
     lines += ["", "## Cells run", "", *coverage(scores, cell_minutes(results))]
     lines += [
         "",
@@ -169,7 +190,7 @@ def report(out: Path, cards: Path | None = None) -> Path | None:
     ]
     path = out / "paper_table.md"
     atomic_write_text(path, "\n".join(lines) + "\n")
-    plot_grid(rows, scores, out / "paper_table.png")
+    plot_grid(rows + new_rows, scores, out / "paper_table.png")
     plot_curves(results, out / "finetuning_curves.png")
     return path
 
@@ -354,7 +375,7 @@ def plot_grid(
     from matplotlib.figure import Figure
 
     families = [f for f in SCRATCH if any(METHODS[r["method"]].family == f for r in rows)]
-    tasks = _ordered((r["task"] for r in rows), PAPER_TASKS)
+    tasks = _ordered((r["task"] for r in rows), COMPARISON_TASKS)
     fig = Figure(figsize=(max(6.0, 1.1 * len(tasks)), 3.2 * len(families)), layout="constrained")
     axes = fig.subplots(len(families), 1, squeeze=False)[:, 0]
     for ax, family in zip(axes, families):
@@ -378,11 +399,12 @@ def plot_grid(
     return path
 
 
-# How the paper groups its ten tasks (the catalog's roles), as the bar charts label them.
+# How the comparison groups its tasks (the catalog's roles), as the bar charts label them.
 ROLE_LABELS = {
     "pretrain": "pretraining tasks",
     "unseen-task": "unseen tasks",
     "unseen-domain": "unseen domains",
+    "new-domain": "new domains",
 }
 
 
@@ -430,7 +452,7 @@ def plot_curves(results: list[dict[str, Any]], path: Path) -> Path | None:
             )
     if not curves:
         return None
-    tasks = _ordered(curves, PAPER_TASKS)
+    tasks = _ordered(curves, COMPARISON_TASKS)
     cols = min(5, len(tasks))
     rows_n = -(-len(tasks) // cols)
     fig = Figure(figsize=(3.0 * cols, 2.6 * rows_n), layout="constrained")
@@ -512,7 +534,7 @@ def matched(
     matrices, and each arm's per-cell episode returns (for the failure share)."""
     tasks = [
         t
-        for t in _ordered({t for t, _, _ in cells}, PAPER_TASKS)
+        for t in _ordered({t for t, _, _ in cells}, COMPARISON_TASKS)
         if all((t, m, s) in cells for m in (ours, base) for s in GRID_SEEDS)
     ]
 
@@ -584,6 +606,40 @@ def comparison_lines(
 
 def _share(x: float) -> str:
     return "-" if np.isnan(x) else f"{x:.0%}"
+
+
+def plot_profiles(results: list[dict[str, Any]], path: Path) -> Path | None:
+    """rliable's performance profiles of :func:`profile_panels`, at ``path`` (None: no panel)."""
+    panels = profile_panels(results)
+    return stats.performance_profile_figure(panels, path) if panels else None
+
+
+def profile_panels(results: list[dict[str, Any]]) -> dict[str, dict[str, np.ndarray]]:
+    """Per family, the ``(seeds, tasks)`` score matrices of its Scratch and the starts compared
+    with it that have cells, on the tasks where every one of them has every seed, titled by
+    the family and that count."""
+    cells = _grid_cells(results)
+    panels = {}
+    for family in SCRATCH:
+        run = {m for _, m, _ in cells}
+        starts = [SCRATCH[family], *dict.fromkeys(o for f, o, _ in COMPARED if f == family)]
+        starts = [m for m in starts if m in run]
+        if len(starts) < 2:  # a profile compares a start with its Scratch
+            continue
+        tasks = [
+            t
+            for t in _ordered({t for t, _, _ in cells}, COMPARISON_TASKS)
+            if all((t, m, s) in cells for m in starts for s in GRID_SEEDS)
+        ]
+        if tasks:
+            title = f"{family.upper()} ({len(tasks)} task{'s' * (len(tasks) > 1)} × "
+            panels[f"{title}{len(GRID_SEEDS)} seeds)"] = {
+                m: np.array(
+                    [[cells[(t, m, s)]["normalized_score"] for t in tasks] for s in GRID_SEEDS]
+                )
+                for m in starts
+            }
+    return panels
 
 
 def statistics_section(
@@ -670,7 +726,7 @@ def curve_section(
     the grid's), the headline at those budgets, and the steps Scratch needs."""
     grid = _grid_cells(results)
     candidates = budget_candidates(curves, held)
-    tasks = _ordered({t for t, _ in candidates}, PAPER_TASKS)
+    tasks = _ordered({t for t, _ in candidates}, COMPARISON_TASKS)
     lines = [
         f"One {CURVE_STEPS}-step run per cell (the recipe's schedule over all its steps), its "
         "weights scored at each budget on the grid's 50 episodes (seed means); each start's "
@@ -747,7 +803,7 @@ def plot_learning_curves(
     band, and its 1,000-step grid cell as a point."""
     from matplotlib.figure import Figure
 
-    tasks = _ordered({p["task"] for p in curves}, PAPER_TASKS)
+    tasks = _ordered({p["task"] for p in curves}, COMPARISON_TASKS)
     cols = min(5, len(tasks))
     rows_n = -(-len(tasks) // cols)
     fig = Figure(figsize=(2.6 * cols, 2.2 * rows_n), layout="constrained")
@@ -791,11 +847,94 @@ def plot_learning_curves(
 
 # -- the targets of the comparison a reviewer accepts ------------------------------------------
 
+# -- new unseen domains ---------------------------------------------------------------------
+
+NEW_DOMAIN = "new domains"  # facts: the kept new domains and the pretrained start's wins there
+
+
+def new_domain_candidates(experts: Path) -> list[dict[str, Any]]:
+    """Each new-domain candidate's SAC expert against the published score its catalog entry
+    names; the first :data:`NEW_DOMAINS` whose expert reaches
+    :data:`NEW_DOMAIN_EXPERT_FRACTION` of it are kept (``kept`` is None before its expert)."""
+    from smart_agents.data.behavior import EXPERT_CONFIG
+
+    rows = []
+    for task in NEW_DOMAIN_TASKS:
+        spec = get_task(task)
+        row: dict[str, Any] = {"task": task, "published": spec.expert_score, "kept": None}
+        row["source"] = spec.expert_source
+        path = experts / task / EXPERT_CONFIG
+        config = json.loads(path.read_text()) if path.is_file() else {}
+        if "evaluation" in config and spec.expert_score:
+            got = float(config["evaluation"]["return_mean"])
+            row.update(
+                expert=got,
+                fraction=got / spec.expert_score,
+                steps=config["trained"]["steps"],
+                hours=config["trained"].get("wall_time_s", float("nan")) / 3600,
+            )
+            kept = sum(bool(r["kept"]) for r in rows)
+            row["kept"] = row["fraction"] >= NEW_DOMAIN_EXPERT_FRACTION and kept < NEW_DOMAINS
+        rows.append(row)
+    return rows
+
+
+def new_domain_section(
+    facts: dict[str, dict[str, Any]], rows: list[dict[str, Any]], experts: Path
+) -> list[str]:
+    """The candidates and why each is kept or dropped, then the kept domains' BC table; the
+    pretrained start's wins there go into ``facts[NEW_DOMAIN]``."""
+    candidates = new_domain_candidates(experts)
+    lines = [
+        f"Domains no pretraining data holds and the paper's grid never touched. A candidate is "
+        f"kept when its state SAC expert (`build_zoo.py --stages experts`) returns at least "
+        f"{NEW_DOMAIN_EXPERT_FRACTION:.0%} of a published score; the first {NEW_DOMAINS} kept "
+        "are the comparison's new domains.",
+        "",
+        "| task | published score | our SAC expert | fraction | SAC steps (hours) | kept | "
+        "published by |",
+        "|---|---:|---:|---:|---:|---|---|",
+    ]
+    for c in candidates:
+        if c["kept"] is None:
+            lines.append(
+                f"| {c['task']} | {c['published']:g} | - | - | - | no expert yet | {c['source']} |"
+            )
+            continue
+        verdict = (
+            "kept"
+            if c["kept"]
+            else (
+                "dropped: under the bar" if c["fraction"] < NEW_DOMAIN_EXPERT_FRACTION else "spare"
+            )
+        )
+        lines.append(
+            f"| {c['task']} | {c['published']:g} | {c['expert']:.1f} | {c['fraction']:.2f} | "
+            f"{c['steps']:,} ({c['hours']:.1f}) | {verdict} | {c['source']} |"
+        )
+    kept = [c["task"] for c in candidates if c["kept"]]
+    ours, base = "bc-smart-exploratory", "bc-scratch"
+    cell = {(r["task"], r["method"]): r for r in rows}
+    whole = [
+        t
+        for t in kept
+        if all(len(cell.get((t, m), {}).get("seeds", ())) == len(GRID_SEEDS) for m in (ours, base))
+    ]
+    wins = [t for t in whole if cell[(t, ours)]["mean"] > cell[(t, base)]["mean"]]
+    facts[NEW_DOMAIN] = {"kept": kept, "whole": whole, "wins": wins}
+    kept_rows = [r for r in rows if r["task"] in kept]
+    if kept_rows:
+        columns = _ordered((r["method"] for r in kept_rows), list(METHODS))
+        lines += ["", "BC at 1,000 steps, the grid's recipe:", "", *_table(kept_rows, columns)]
+    return lines
+
+
 BC_LABEL = "BC: bc-smart-exploratory against bc-scratch"
 OWN_BUDGET_LABEL = "BC, each start at its own budget"
 SLOW = "slow"  # facts: on how many tasks Scratch needs more than twice the steps
 SLOW_TASKS_NEEDED = 7  # of the 13 tasks (the paper's ten and three new unseen domains)
 ALL_TASKS = 13
+NEW_DOMAIN_WINS_NEEDED = 2  # of the NEW_DOMAINS
 
 
 def _verdict_line(what: str, met: bool | None, figure: str) -> str:
@@ -849,11 +988,24 @@ def review_targets(
             else f"{slow['tasks']} of {slow['of']} tasks with curves",
         )
     )
+    new = facts.get(NEW_DOMAIN, {"kept": [], "whole": [], "wins": []})
+    if len(new["whole"]) == NEW_DOMAINS:
+        figure = (
+            f"beats it on {len(new['wins'])} of {NEW_DOMAINS} ({', '.join(new['wins']) or 'none'})"
+        )
+    else:
+        figure = (
+            f"{len(new['kept'])} of {NEW_DOMAINS} domains kept so far, "
+            f"{len(new['whole'])} with every seed of both starts"
+        )
     lines.append(
         _verdict_line(
-            "the pretrained start beats Scratch on at least 2 of 3 new unseen domains",
-            None,
-            "the new domains' experts and cells are not made yet",
+            f"at 1,000 steps the pretrained start beats Scratch on at least "
+            f"{NEW_DOMAIN_WINS_NEEDED} of {NEW_DOMAINS} new unseen domains",
+            len(new["wins"]) >= NEW_DOMAIN_WINS_NEEDED
+            if len(new["whole"]) == NEW_DOMAINS
+            else None,
+            figure,
         )
     )
     pairs = pair_agreement(results)[0]

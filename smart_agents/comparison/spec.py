@@ -29,6 +29,12 @@ CURVES = "curves"
 CURVE_STEPS = 4000
 CURVE_BUDGETS = (500, 1000, 2000, 4000)
 CURVE_METHODS = ("bc-scratch", "bc-smart-exploratory", "bc-smart-random")
+# New unseen domains (catalog role "new-domain"): a candidate is kept when its SAC expert's
+# return reaches this fraction of the published score its catalog entry names, and the
+# comparison keeps NEW_DOMAINS of them, each run with NEW_DOMAIN_METHODS.
+NEW_DOMAIN_EXPERT_FRACTION = 0.6
+NEW_DOMAINS = 3
+NEW_DOMAIN_METHODS = CURVE_METHODS
 
 
 LEARNERS = ("ct", "dt", "sac")

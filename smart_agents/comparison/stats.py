@@ -22,6 +22,7 @@ BOOTSTRAP_REPS = 2000  # rliable's examples use 2,000 to 50,000; the intervals s
 BOOTSTRAP_SEED = 0  # the intervals are a function of the results: the same every report
 CONFIDENCE = 0.95
 FAILURE_FRACTION = 0.2  # an episode fails when its return is under this fraction of the expert's
+PROFILE_POINTS = 81  # thresholds a performance profile is drawn at
 
 
 @dataclass(frozen=True)
@@ -170,25 +171,28 @@ def verdict(estimate: Estimate, no_effect: float, *more: Estimate) -> str:
     return "shown" if all(e.excludes(no_effect) for e in (estimate, *more)) else "not shown"
 
 
-def performance_profile_figure(matrices: dict[str, np.ndarray], path, title: str = ""):
-    """rliable's performance profiles (the share of runs above each normalised score, with
-    bootstrap bands) of each start, in one figure at ``path``."""
+def performance_profile_figure(panels: dict[str, dict[str, np.ndarray]], path):
+    """rliable's performance profiles: per panel (its title: its starts' score matrices), the
+    share of runs scoring above each normalised score, with stratified-bootstrap bands; one
+    figure at ``path``."""
     from matplotlib.figure import Figure
 
     rly = _rliable()
-    top = max(1.0, max(float(m.max()) for m in matrices.values()))
-    taus = np.linspace(0.0, top, 81)
-    with _seeded():
-        profiles, bands = rly.create_performance_profile(matrices, taus, reps=BOOTSTRAP_REPS)
-    fig = Figure(figsize=(5.0, 3.4), layout="constrained")
-    ax = fig.add_subplot()
-    for name, profile in profiles.items():
-        (line,) = ax.plot(taus, profile, label=name)
-        ax.fill_between(taus, bands[name][0], bands[name][1], color=line.get_color(), alpha=0.2)
-    ax.set_xlabel("normalised score τ")
-    ax.set_ylabel("fraction of runs with score > τ")
-    ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=7)
-    ax.grid(alpha=0.3)
+    fig = Figure(figsize=(4.2 * len(panels), 3.2), layout="constrained")
+    axes = fig.subplots(1, len(panels), squeeze=False)[0]
+    for ax, (title, matrices) in zip(axes, panels.items()):
+        top = max(1.0, max(float(m.max()) for m in matrices.values()))
+        taus = np.linspace(0.0, top, PROFILE_POINTS)
+        with _seeded():
+            profiles, bands = rly.create_performance_profile(matrices, taus, reps=BOOTSTRAP_REPS)
+        for name, profile in profiles.items():
+            (line,) = ax.plot(taus, profile, label=name)
+            low, high = bands[name]
+            ax.fill_between(taus, low, high, color=line.get_color(), alpha=0.2)
+        ax.set_xlabel("normalised score τ", fontsize=8)
+        ax.set_title(title, fontsize=9)
+        ax.legend(fontsize=7)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("fraction of runs with score > τ", fontsize=8)
     fig.savefig(path, dpi=120)
     return path

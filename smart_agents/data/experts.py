@@ -53,6 +53,11 @@ EXPERT_STEPS = {
     "walker-run": 200_000,
     "cheetah-run": 200_000,
     "hopper-hop": 200_000,
+    # The comparison's new-domain candidates: about two CPU hours each (the budget for
+    # an expert that must reach 0.6 of a published score).
+    "fish-swim": 150_000,
+    "reacher-hard": 150_000,
+    "acrobot-swingup": 150_000,
 }
 # Per task, where SAC's defaults (LearnerConfig()) did not learn it: pendulum-swingup's reward is
 # sparse (pole upright), and with 1-step targets the learner only learnt to hold the pole when an
