@@ -137,6 +137,9 @@ def test_the_report_gives_rliable_statistics_and_each_start_at_its_own_budget(tm
     assert "| 4000 | 500 | 4000 |" in curves
     assert "**BC, each start at its own budget**" in curves
     assert (out / "learning_curves.png").stat().st_size > 0
+    # What the reviewer's comparison has of what it asks for: 4 tasks of 10, three seeds each.
+    assert "| bc-scratch, the paper's ten | 12 | 0 | 30 |" in text
+    assert "| bc-smart-exploratory, the paper's ten | 12 | 12 | 30 |" in text
 
 
 def test_the_data_table_counts_the_pairs_whose_arms_ran_differently(tmp_path):

@@ -30,6 +30,7 @@ from smart_agents.comparison.results import (
     read_results,
 )
 from smart_agents.comparison.spec import (
+    CURVE_METHODS,
     CURVE_STEPS,
     GRID_SEEDS,
     GRID_STARTS,
@@ -175,7 +176,8 @@ def report(out: Path, cards: Path | None = None, experts: Path | None = None) ->
         *targets(rows, paper_scores),
         *review_targets(facts, results, curves),
     ]
-    lines += ["", "## Cells run", "", *coverage(scores, cell_minutes(results))]
+    lines += ["", "## Cells run", "", *coverage(paper_scores, cell_minutes(results))]
+    lines += ["", *reviewer_coverage(curves, read_held_aside(out))]
     lines += [
         "",
         "## Data",
@@ -193,6 +195,25 @@ def report(out: Path, cards: Path | None = None, experts: Path | None = None) ->
     plot_grid(rows + new_rows, scores, out / "paper_table.png")
     plot_curves(results, out / "finetuning_curves.png")
     return path
+
+
+def reviewer_coverage(
+    curves: list[dict[str, Any]], held: dict[tuple[str, str, int], dict[str, Any]]
+) -> list[str]:
+    """How many of the learning curves and held-aside scores the reviewer's comparison asks for
+    are in: per method, on the paper's ten tasks and on the kept new domains' (any so far)."""
+    lines = [
+        f"| learning curves ({CURVE_STEPS} steps) and held-aside scores | curves | "
+        "held-aside cells | of (each) |",
+        "|---|---:|---:|---:|",
+    ]
+    for method in CURVE_METHODS:
+        for label, tasks in (("the paper's ten", PAPER_TASKS), ("new domains", NEW_DOMAIN_TASKS)):
+            n_curves = sum(p["method"] == method and p["task"] in tasks for p in curves)
+            n_held = sum(m == method and t in tasks for t, m, _ in held)
+            want = (len(tasks) if tasks is PAPER_TASKS else NEW_DOMAINS) * len(GRID_SEEDS)
+            lines.append(f"| {method}, {label} | {n_curves} | {n_held} | {want} |")
+    return lines
 
 
 def seed_wins(scores: dict[tuple[str, str], dict[int, float]], method: str) -> tuple[int, int]:
