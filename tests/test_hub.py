@@ -447,8 +447,11 @@ def test_the_zoo_pretrained_bodies_index_the_seed_mean_of_their_downstream_cells
 def test_every_expert_and_dataset_card_parses_with_its_metadata():
     from huggingface_hub import DatasetCard, ModelCard
 
+    from smart_agents.catalog import COMPARISON_TASKS, PAPER_TASKS
+
     experts = sorted((REPO / "zoo" / "experts").glob("*/expert.json"))
-    assert len(experts) == 10
+    # The paper's ten, and the new-domain candidates' tried so far.
+    assert set(PAPER_TASKS) <= {p.parent.name for p in experts} <= set(COMPARISON_TASKS)
     for config_path in experts:
         config = json.loads(config_path.read_text())
         card = ModelCard.load(config_path.parent / "README.md")
