@@ -123,6 +123,7 @@ def test_the_report_gives_rliable_statistics_and_each_start_at_its_own_budget(tm
                 "seed": seed,
                 "held_aside": _score(task, base + 0.2),
                 "eval": _score(task, base + 0.2),
+                "reproduces_cell": i > 0,
             }
             (folder / HELD_ASIDE).write_text(json.dumps(held))
     text = report(out).read_text()
@@ -136,6 +137,7 @@ def test_the_report_gives_rliable_statistics_and_each_start_at_its_own_budget(tm
     # Scratch's best held-aside budget there is its last; the pretrained start's ties go first.
     assert "| 4000 | 500 | 4000 |" in curves
     assert "**BC, each start at its own budget**" in curves
+    assert "12 grid cells scored on the held-aside episodes, 9 of them by a checkpoint" in curves
     assert (out / "learning_curves.png").stat().st_size > 0
     # What the reviewer's comparison has of what it asks for: 4 tasks of 10, three seeds each.
     assert "| bc-scratch, the paper's ten | 12 | 0 | 30 |" in text

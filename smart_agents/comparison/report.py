@@ -795,6 +795,14 @@ def curve_section(
         f"- Scratch needs more than twice the pretrained start's steps to reach its "
         f"1,000-step score on {sum(slow)} of {len(slow)} tasks.",
     ]
+    if held:
+        same = sum(bool(p.get("reproduces_cell")) for p in held.values())
+        lines.append(
+            f"- The 1,000-step candidates: {len(held)} grid cells scored on the held-aside "
+            f"episodes, {same} of them by a checkpoint that reproduces the cell's own score; "
+            "the others were trained again from another build of the data or on another CPU, "
+            "and a candidate is always scored by its own checkpoint on both sets of episodes."
+        )
     both = [t for t in tasks if (t, ours) in chosen and (t, base) in chosen]
     if both:
 
