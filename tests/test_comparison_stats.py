@@ -256,3 +256,27 @@ def test_performance_profiles_take_the_tasks_every_start_has_every_seed_of():
     matrices = panels["BC (1 task × 3 seeds)"]
     assert set(matrices) == {"bc-scratch", "bc-smart-exploratory", "bc-smart-random"}
     assert all(m.shape == (len(GRID_SEEDS), 1) for m in matrices.values())
+
+
+def test_rerun_differing_removes_both_arms_and_every_start_on_a_removed_scratch(tmp_path):
+    from smart_agents.comparison.cli import remove_differing
+
+    out, runs = tmp_path / "results", tmp_path / "runs"
+    arms = {
+        ("walker-walk", "bc-scratch"): "fp32",
+        ("walker-walk", "bc-smart-exploratory"): "bf16",  # ran differently from its Scratch
+        ("walker-walk", "bc-smart-random"): "fp32",  # matched, but on that Scratch
+        ("finger-spin", "bc-scratch"): "fp32",
+        ("finger-spin", "bc-smart-exploratory"): "fp32",
+    }
+    for (task, method), precision in arms.items():
+        record = {"precision": precision, "data_fingerprint": "aa"}
+        _cell(out, task, method, 0, 0.4, provenance=record)
+        Run(task, method, 0).folder(runs).mkdir(parents=True)
+    removed = remove_differing(out, runs)
+    assert {(r.task, r.method) for r in removed} == {k for k in arms if k[0] == "walker-walk"}
+    for (task, method), _ in arms.items():
+        kept = task == "finger-spin"
+        assert (Run(task, method, 0).folder(out) / RESULTS).is_file() == kept
+        assert Run(task, method, 0).folder(runs).is_dir() == kept
+    assert remove_differing(out, runs) == []  # nothing differs any more

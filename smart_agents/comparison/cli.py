@@ -84,6 +84,13 @@ def add_paper_table(subparsers) -> None:
     )
     p.add_argument("--report-only", action="store_true", help="only regenerate the report")
     p.add_argument(
+        "--rerun-differing",
+        action="store_true",
+        help="first remove the results and training state of both arms of every pair whose "
+        "arms ran differently (precision or data; the report's Data section), and of every "
+        "other start paired with a Scratch so removed, so that the grid runs them again here",
+    )
+    p.add_argument(
         "--save-state",
         action="store_true",
         help="only copy the state of each start being pretrained to OUT/pretrained/<name>.partial/ "
@@ -122,6 +129,9 @@ def cmd_paper_table(args) -> int:
         if not saved:
             print(f"no start is being pretrained under {args.runs}")
         return 0
+    if args.rerun_differing and not args.report_only:
+        for run in remove_differing(out, Path(args.runs)):
+            print(f"removed {run.task} {run.method} seed {run.seed}: it runs again", flush=True)
     if not args.report_only:
         recipe = recipe_from_args(args)
         grid_cfg = GridConfig(
@@ -162,6 +172,25 @@ def cmd_paper_table(args) -> int:
         for card in update_model_cards(summarize(collect_results(read_results(out))), zoo):
             print(f"model card: {shown(card)}")
     return 0
+
+
+def remove_differing(out: Path, runs: Path) -> list[Run]:
+    """Remove the cells of every pair whose arms ran differently (and every start paired with a
+    Scratch removed, so that its pair matches again): their results, held-aside scores and
+    training state, so that the grid trains them afresh. Returns them."""
+    import shutil
+
+    from smart_agents.comparison.report import pair_checks
+    from smart_agents.comparison.results import HELD_ASIDE, read_results
+
+    pairs = pair_checks(read_results(out))
+    redo = dict.fromkeys(run for a, b, same in pairs if same is False for run in (a, b))
+    redo.update(dict.fromkeys(a for a, b, _ in pairs if b in redo))
+    for run in redo:
+        for name in (RESULTS, HELD_ASIDE):
+            (run.folder(out) / name).unlink(missing_ok=True)
+        shutil.rmtree(run.folder(runs), ignore_errors=True)
+    return list(redo)
 
 
 def _kept_or_said_why(task: str, experts: Path) -> bool:

@@ -40,6 +40,7 @@ from smart_agents.comparison.spec import (
     NEW_DOMAIN_EXPERT_FRACTION,
     NEW_DOMAINS,
     SCRATCH,
+    Run,
     grid,
 )
 from smart_agents.files import atomic_write_text
@@ -267,13 +268,12 @@ def _same(a: dict[str, Any], b: dict[str, Any], field: str, fallback: str) -> bo
     return None if x is None or y is None else x == y
 
 
-def pair_agreement(results: list[dict[str, Any]]) -> list[str]:
-    """How many of the pairs the verdicts use (a start and its Scratch, on one task and seed)
-    ran the same way: the same precision, on the same data. A pair whose arms differ compares
-    machines as well as starts."""
+def pair_checks(results: list[dict[str, Any]]) -> list[tuple[Run, Run, bool | None]]:
+    """Every pair the verdicts use (a start and its Scratch, on one task and seed) and whether
+    its arms ran the same way: the same precision, on the same data (None: a cell made before
+    cells recorded them). A pair whose arms differ compares machines as well as starts."""
     cells = {(p["task"], p["method"], int(p["seed"])): p for p in results}
-    same = differ = unknown = 0
-    differing = []
+    pairs = []
     for _, ours, base in COMPARED:
         for (task, method, seed), a in sorted(cells.items()):
             b = cells.get((task, base, seed))
@@ -283,17 +283,21 @@ def pair_agreement(results: list[dict[str, Any]]) -> list[str]:
                 _same(a, b, "precision", "precision"),
                 _same(a, b, "data_fingerprint", "dataset_sha256"),
             ]
-            if False in checks:
-                differ += 1
-                differing.append(f"{ours} {task} s{seed}")
-            elif None in checks:
-                unknown += 1
-            else:
-                same += 1
+            same = False if False in checks else None if None in checks else True
+            pairs.append((Run(task, ours, seed), Run(task, base, seed), same))
+    return pairs
+
+
+def pair_agreement(results: list[dict[str, Any]]) -> list[str]:
+    """How many of the pairs the verdicts use ran the same way (:func:`pair_checks`)."""
+    pairs = pair_checks(results)
+    same = sum(s is True for *_, s in pairs)
+    unknown = sum(s is None for *_, s in pairs)
+    differing = [f"{a.method} {a.task} s{a.seed}" for a, _, s in pairs if s is False]
     lines = [
         f"Pairs the verdicts use (a start and its Scratch on one task and seed): {same} ran the "
-        f"same way (precision and data), **{differ} differ**, {unknown} cannot tell (a cell "
-        "made before cells recorded their precision or data)."
+        f"same way (precision and data), **{len(differing)} differ**, {unknown} cannot tell (a "
+        "cell made before cells recorded their precision or data)."
     ]
     if differing:
         lines += ["", "Differing: " + ", ".join(differing) + "."]
@@ -1037,8 +1041,7 @@ def review_targets(
             figure,
         )
     )
-    pairs = pair_agreement(results)[0]
-    differ = int(pairs.split("**")[1].split()[0])
+    differ = sum(same is False for *_, same in pair_checks(results))
     lines.append(
         _verdict_line(
             "every pair a verdict uses ran the same way", differ == 0, f"{differ} pairs differ"
