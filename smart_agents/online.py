@@ -363,6 +363,9 @@ def run_cell(
     curve_path = run_dir / "curve.json"
     saved = saved_state(state_dir)
     venv = train_env(cell, cfg, features)
+    # Before the learner seeds (or a resume restores) the RNGs: building envs draws nothing
+    # from them after that point, in a fresh run as in a resumed one.
+    evaluator = eval_env(cell, cfg, features, min(cfg.eval_envs, cfg.eval_episodes))
     model = SAC("MlpPolicy", venv, seed=cell.seed, device="cpu", verbose=0, **algo_kwargs)
     wall_before, curve = 0.0, []
     if saved is not None:
@@ -375,7 +378,6 @@ def run_cell(
                 for p in json.loads(curve_path.read_text())
                 if p["agent_steps"] <= model.num_timesteps
             ]
-    evaluator = eval_env(cell, cfg, features, min(cfg.eval_envs, cfg.eval_episodes))
 
     resume = ResumeCallback(state_dir, settings, wall_time_before=wall_before)
 

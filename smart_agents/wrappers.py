@@ -51,11 +51,13 @@ def load_model(
     """A checkpoint's Control Transformer (folder, zoo name or Hub id), in eval mode.
 
     ``scratch``: the same architecture with fresh weights drawn from ``seed`` (the paper's
-    Scratch baseline), without touching the global torch RNG.
+    Scratch baseline). Neither kind touches the global torch RNG: building the model's
+    initial weights before loading would otherwise draw from it, so an env built after a
+    learner's RNG is seeded or restored (a resumed run's evaluator) would shift the learner.
     """
-    model, meta = load_checkpoint(hub.resolve(checkpoint))
-    if scratch:
-        with torch.random.fork_rng(devices=[]):
+    with torch.random.fork_rng(devices=[]):
+        model, meta = load_checkpoint(hub.resolve(checkpoint))
+        if scratch:
             torch.manual_seed(seed)
             model = ControlTransformer(model.config)
     return model.eval(), meta

@@ -119,6 +119,32 @@ def test_a_killed_cell_resumes_and_ends_as_an_uninterrupted_one(tmp_path):
     assert whole["final"]["first_seed"] == seeds["final"] != whole["curve"][0]["first_seed"]
 
 
+def test_a_killed_features_cell_resumes_and_ends_as_an_uninterrupted_one(tmp_path):
+    # Building the evaluator's frozen model after the saved RNG state is put back would shift
+    # SAC's action noise on resume only.
+    cfg = _quick(
+        tmp_path,
+        budget=64,
+        eval_every=64,
+        max_episode_steps=4,
+        eval_episodes=1,
+        final_episodes=1,
+        eval_envs=1,
+        learning_starts=2,
+    )
+    cell = Cell("cartpole-swingup", "smart-exploratory", 0)
+    whole = run_cell(cell, cfg, "context", tmp_path / "a", tmp_path / "ra")
+    with pytest.raises(Interrupted):  # after the state saved at the episode start of step 8
+        run_cell(cell, cfg, "context", tmp_path / "b", tmp_path / "rb", interrupt_at=10)
+    resumed = run_cell(cell, cfg, "context", tmp_path / "b", tmp_path / "rb")
+    assert whole["final"]["returns"] == resumed["final"]["returns"]
+    weights = [
+        load_file(str(cell.folder(tmp_path / r) / "policy" / "model.safetensors"))
+        for r in ("ra", "rb")
+    ]
+    assert all((weights[0][k] == weights[1][k]).all() for k in weights[0])
+
+
 def test_a_features_cell_runs_on_frozen_features_of_pixel_frames(tmp_path):
     cfg = _quick(
         tmp_path,

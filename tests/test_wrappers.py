@@ -159,3 +159,13 @@ def test_action_layout_and_user_mistakes(tiny):
         SMARTFeatures(gym.make(f"smart_agents/{TASK}-v0", image_size=64), CKPT)
     for env in (finger, cartpole):
         env.close()
+
+
+@pytest.mark.parametrize("scratch", [False, True])
+def test_building_the_wrapper_leaves_the_global_rng_alone(tiny, scratch):
+    # A learner seeded before its evaluation env is built must draw the same noise either way.
+    torch.manual_seed(0)
+    before = torch.get_rng_state()
+    env = SMARTFeatures(_tiny_env(), tiny, features="context", scratch=scratch)
+    assert torch.equal(torch.get_rng_state(), before)
+    env.close()
