@@ -68,6 +68,10 @@ GRID_ARM = "sac-cnn"
 SEED_STRIDE = 10_000
 CURVE_SEED_BASE = 100_000_000
 FINAL_SEED_BASE = 200_000_000
+MAX_SEED = CURVE_SEED_BASE // SEED_STRIDE  # cell seeds from here on would train on curve seeds
+EVAL_ENV_STRIDE = 1_000  # env j of an evaluation seeds its episodes from first_seed + j * this
+MAX_EVAL_ENVS = SEED_STRIDE // EVAL_ENV_STRIDE
+DMC_CONTROL_STEPS = 1_000  # every suite task's time limit, in control steps
 
 
 @dataclass(frozen=True)
@@ -127,6 +131,28 @@ class StudyConfig:
             raise ValueError(f"--final-episodes must be >= 0, got {self.final_episodes}")
         for task in self.tasks:
             check_task(task)
+        check_seeds(self.seeds, "--seeds")
+        if self.eval_envs > MAX_EVAL_ENVS:
+            raise ValueError(
+                f"--eval-envs must be <= {MAX_EVAL_ENVS} (each env draws its episode seeds from "
+                f"a range of {EVAL_ENV_STRIDE}), got {self.eval_envs}"
+            )
+        for name in ("eval_episodes", "final_episodes"):
+            episodes = getattr(self, name)
+            per_env = -(-episodes // max(1, min(self.eval_envs, episodes)))
+            if per_env > EVAL_ENV_STRIDE:
+                raise ValueError(
+                    f"--{name.replace('_', '-')} {episodes} over {self.eval_envs} env(s) needs "
+                    f"more than {EVAL_ENV_STRIDE} episode seeds per env: raise --eval-envs"
+                )
+        for task in self.tasks:
+            repeat = get_task(task).action_repeat
+            length = self.max_episode_steps or DMC_CONTROL_STEPS // repeat
+            if -(-(self.budget // repeat) // length) > SEED_STRIDE:
+                raise ValueError(
+                    f"--budget {self.budget} runs more than {SEED_STRIDE} training episodes of "
+                    f"{length} agent steps on {task}: the next seed's episodes would repeat"
+                )
         unknown = sorted(set(self.arms) - set(ARMS))
         if unknown:
             raise ValueError(f"--arms: unknown arm(s) {unknown}; choose from {sorted(ARMS)}")
@@ -146,6 +172,13 @@ def check_task(task: str) -> str:
     if name in RESERVED:
         raise ValueError(f"--tasks: {name} is reserved and never run by the study")
     return name
+
+
+def check_seeds(seeds: Sequence[int], about: str) -> None:
+    """Raises unless every seed keeps its episodes' env seeds in ranges of its own."""
+    bad = [s for s in seeds if not 0 <= s < MAX_SEED]
+    if bad:
+        raise ValueError(f"{about} must be in [0, {MAX_SEED}), got {bad}")
 
 
 @dataclass(frozen=True)
@@ -238,9 +271,6 @@ def train_env(cell: Cell, cfg: StudyConfig, features: str):
         return Monitor(env)
 
     return DummyVecEnv([make])
-
-
-EVAL_ENV_STRIDE = 1_000  # env j of an evaluation seeds its episodes from first_seed + j * this
 
 
 def eval_env(cell: Cell, cfg: StudyConfig, features: str, n: int):
@@ -502,11 +532,24 @@ def choose_features(
     from smart_agents.wrappers import FEATURES
 
     task = check_task(task)
+    check_seeds(seeds, "--choice-seeds")
     overlap = sorted(set(seeds) & set(cfg.seeds))
     if overlap:
         raise ValueError(f"--choice-seeds {overlap} are study seeds: hold other seeds aside")
+    if budget < cfg.eval_every:
+        raise ValueError(
+            f"--choice-budget {budget} is below --eval-every {cfg.eval_every}: the choice "
+            "reads the last curve point, and there would be none"
+        )
     torch.set_num_threads(cfg.threads)
     short = dataclasses.replace(cfg, budget=budget)
+    repeat = get_task(task).action_repeat
+    asked = {
+        "budget_env_steps": budget // repeat * repeat,
+        "max_episode_steps": cfg.max_episode_steps,
+        "curve_episodes": cfg.eval_episodes,
+        "curve_every": max(1, cfg.eval_every // repeat),
+    }
     scores, cells_run = {}, {}
     for features in FEATURES:
         lasts = []
@@ -514,8 +557,20 @@ def choose_features(
             cell = Cell(task, "smart-exploratory", seed)
             out = Path(cfg.out) / "features-choice" / features
             path = cell.folder(out) / RESULTS
-            if path.is_file():
+            if path.is_file():  # a whole cell of an earlier choice: only if run as asked
                 result = json.loads(path.read_text())
+                curve = result["curve"]
+                ran = {
+                    "budget_env_steps": result["budget_env_steps"],
+                    "max_episode_steps": result["max_episode_steps"],
+                    "curve_episodes": curve[0]["episodes"] if curve else None,
+                    "curve_every": curve[0]["agent_steps"] if curve else None,
+                }
+                if ran != asked:
+                    raise ValueError(
+                        f"{path} ran {ran}, this choice asks {asked}: choose with the same "
+                        "settings or into a fresh --out"
+                    )
             else:
                 runs = Path(cfg.runs) / "features-choice" / features
                 result = run_cell(cell, short, features, out, runs, final=False)

@@ -78,6 +78,34 @@ def test_the_spec_holds_the_five_tasks_four_arms_and_disjoint_seeds():
         StudyConfig(arms=("sac-pixels",))
 
 
+def test_settings_that_would_overlap_episode_seed_ranges_are_refused():
+    for overrides, flag in (
+        ({"seeds": (online.MAX_SEED,)}, "--seeds"),  # its training seeds are curve seeds
+        ({"seeds": (-1,)}, "--seeds"),
+        ({"eval_envs": 11}, "--eval-envs"),  # env 10 would draw the next seed's episodes
+        ({"eval_envs": 1, "final_episodes": 1001}, "--final-episodes"),
+        ({"budget": 40_004, "max_episode_steps": 1}, "--budget"),  # 10,001 training episodes
+    ):
+        with pytest.raises(ValueError, match=flag):
+            StudyConfig(**overrides)
+    StudyConfig(seeds=(online.MAX_SEED - 1,), eval_envs=10, budget=100_000)
+    with pytest.raises(ValueError, match="--choice-seeds"):
+        choose_features(StudyConfig(), seeds=(online.MAX_SEED,))
+    with pytest.raises(ValueError, match="--choice-budget"):
+        choose_features(StudyConfig(), budget=5_000)  # below --eval-every: no curve point
+
+
+def test_the_choice_does_not_reuse_a_cell_run_with_other_settings(tmp_path):
+    cfg = _quick(tmp_path, budget=40, eval_every=40, max_episode_steps=5)
+    stale = Cell("cartpole-swingup", "smart-exploratory", 100)
+    path = stale.folder(Path(cfg.out) / "features-choice" / "frame") / "results.json"
+    path.parent.mkdir(parents=True)
+    curve = [{"agent_steps": 10, "episodes": 2, "mean": 1.0}]
+    path.write_text(json.dumps({"budget_env_steps": 80, "max_episode_steps": 5, "curve": curve}))
+    with pytest.raises(ValueError, match="ran .*budget_env_steps.*: 80"):
+        choose_features(cfg, seeds=(100,), budget=40)
+
+
 def test_the_anchors_cite_their_tables_for_the_five_tasks_only():
     anchors = json.loads(ANCHORS.read_text())
     assert set(anchors["scores"]) == set(TASKS) == set(anchors["action_repeat"])
