@@ -632,7 +632,10 @@ def grid_cells(grid: str | os.PathLike, task: str) -> list[float]:
 def _fmt(values: Sequence[float]) -> str:
     if not values:
         return "-"
-    return f"{np.mean(values):.0f} ± {np.std(values):.0f} [{len(values)}]"
+    # The sample std (ddof 1), as the comparison's report gives it: three seeds' population std
+    # reads ~18% too small.
+    std = float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
+    return f"{np.mean(values):.0f} ± {std:.0f} [{len(values)}]"
 
 
 def _final_means(results: list[dict[str, Any]]) -> list[float]:
@@ -652,7 +655,7 @@ def write_report(out: str | os.PathLike, grid: str | os.PathLike = "results") ->
         "# DMC100k: pretrained SMART features inside online RL",
         "",
         "Return over the final fresh episodes at the end of each cell (SB3 SAC, MlpPolicy on "
-        "frozen features or state): mean ± std over seeds [seeds]. Published anchors: "
+        "frozen features or state): mean ± sample std over seeds [seeds]. Published anchors: "
         "mean ± std at 100K environment steps with the PlaNet benchmark's per-task action "
         "repeats; ours is 4 on every task. "
         f"`{GRID_ARM} (grid)`: the comparison grid's SAC CnnPolicy cells at the grid's budget "

@@ -246,7 +246,8 @@ def test_the_report_puts_the_anchors_beside_our_cells(tmp_path):
             path.write_text(json.dumps(_fake_result("walker-walk", arm, seed, value)))
     report = write_report(out, grid=tmp_path / "no-grid").read_text()
     (row,) = [line for line in report.splitlines() if line.startswith("| walker-walk")]
-    assert "510 ± 10 [2]" in row and "110 ± 10 [2]" in row and "403 ± 24" in row
+    # The sample std over seeds: 500 and 520 give 14, not the population's 10.
+    assert "510 ± 14 [2]" in row and "110 ± 14 [2]" in row and "403 ± 24" in row
     assert "random-init wrapper on 1 of 1" in report
     assert "pixel SAC on 1 of 1" in report and "CURL on 1 of 1" in report
     assert "DrQ on 0 of 1" in report
