@@ -169,3 +169,20 @@ def test_building_the_wrapper_leaves_the_global_rng_alone(tiny, scratch):
     env = SMARTFeatures(_tiny_env(), tiny, features="context", scratch=scratch)
     assert torch.equal(torch.get_rng_state(), before)
     env.close()
+
+
+def test_random_init_features_come_from_fresh_weights_of_the_same_architecture(tiny):
+    pretrained = SMARTFeatures(_tiny_env(), tiny, features="context").encoder.model
+    fresh = [
+        SMARTFeatures(_tiny_env(), tiny, features="context", scratch=True, seed=s).encoder.model
+        for s in (1, 1, 2)  # the tiny checkpoint itself holds seed 0's initial weights
+    ]
+    ref = pretrained.state_dict()
+    assert fresh[0].config == pretrained.config
+    for model in fresh:
+        state = model.state_dict()
+        assert {k: v.shape for k, v in state.items()} == {k: v.shape for k, v in ref.items()}
+    weight = "obs_tokenizer.proj.weight"
+    assert not torch.equal(fresh[0].state_dict()[weight], ref[weight])
+    assert torch.equal(fresh[0].state_dict()[weight], fresh[1].state_dict()[weight])  # seeded
+    assert not torch.equal(fresh[0].state_dict()[weight], fresh[2].state_dict()[weight])
