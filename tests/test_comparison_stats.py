@@ -194,15 +194,14 @@ def test_a_new_domain_is_kept_by_its_expert_against_the_published_score(tmp_path
 
 
 def test_paper_table_skips_a_dropped_new_domain_in_one_line(tmp_path, capsys):
-    from smart_agents.comparison.cli import _kept_or_said_why
+    from smart_agents.comparison.cli import dropped_new_domains
 
     _expert(tmp_path, "fish-swim", 0.3)
-    assert not _kept_or_said_why("fish-swim", tmp_path)
+    # acrobot-swingup has no expert yet (the grid says what it lacks); walker-walk is the paper's
+    assert dropped_new_domains(tmp_path) == {"fish-swim"}
     line = capsys.readouterr().out.strip()
     assert line.startswith("fish-swim: skipped") and "0.30 of the published 690.4" in line
     assert "\n" not in line
-    assert _kept_or_said_why("acrobot-swingup", tmp_path)  # no expert yet: the grid says why
-    assert _kept_or_said_why("walker-walk", tmp_path)
 
 
 def test_the_new_domains_are_judged_apart_from_the_papers_ten(tmp_path):

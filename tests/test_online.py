@@ -133,11 +133,7 @@ def test_a_killed_cell_resumes_and_ends_as_an_uninterrupted_one(tmp_path):
         {k: v for k, v in p.items() if k not in timing} for p in resumed["curve"]
     ]
     assert whole["final"]["returns"] == resumed["final"]["returns"]
-    weights = [
-        load_file(str(cell.folder(tmp_path / r) / "policy" / "model.safetensors"))
-        for r in ("ra", "rb")
-    ]
-    assert all((weights[0][k] == weights[1][k]).all() for k in weights[0])
+    assert _same_policy(cell, tmp_path / "ra", tmp_path / "rb")
     assert not (cell.folder(tmp_path / "rb") / "resume").exists()  # the replay is dropped
     prov = whole["provenance"]
     assert {"precision", "torch", "cpu", "threads", "commit", "stable_baselines3"} <= set(prov)
@@ -145,6 +141,14 @@ def test_a_killed_cell_resumes_and_ends_as_an_uninterrupted_one(tmp_path):
     assert whole["steps_per_s"] > 0 and whole["train_wall_time_s"] > 0
     seeds = episode_seeds(0)
     assert whole["final"]["first_seed"] == seeds["final"] != whole["curve"][0]["first_seed"]
+
+
+def _same_policy(cell, runs_a, runs_b) -> bool:
+    """Whether two runs' folders hold a cell's policy with equal weights."""
+    a, b = (
+        load_file(str(cell.folder(r) / "policy" / "model.safetensors")) for r in (runs_a, runs_b)
+    )
+    return a.keys() == b.keys() and all((a[k] == b[k]).all() for k in a)
 
 
 def test_a_killed_features_cell_resumes_and_ends_as_an_uninterrupted_one(tmp_path):
@@ -166,11 +170,7 @@ def test_a_killed_features_cell_resumes_and_ends_as_an_uninterrupted_one(tmp_pat
         run_cell(cell, cfg, "context", tmp_path / "b", tmp_path / "rb", interrupt_at=10)
     resumed = run_cell(cell, cfg, "context", tmp_path / "b", tmp_path / "rb")
     assert whole["final"]["returns"] == resumed["final"]["returns"]
-    weights = [
-        load_file(str(cell.folder(tmp_path / r) / "policy" / "model.safetensors"))
-        for r in ("ra", "rb")
-    ]
-    assert all((weights[0][k] == weights[1][k]).all() for k in weights[0])
+    assert _same_policy(cell, tmp_path / "ra", tmp_path / "rb")
 
 
 def test_a_features_cell_runs_on_frozen_features_of_pixel_frames(tmp_path):

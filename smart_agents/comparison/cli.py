@@ -145,7 +145,8 @@ def cmd_paper_table(args) -> int:
         methods = args.methods or (
             list(CURVE_METHODS[:2]) if args.curves or args.held_aside else list(METHODS)
         )
-        tasks = [t for t in args.tasks if _kept_or_said_why(t, zoo_dir() / "experts")]
+        dropped = dropped_new_domains(zoo_dir() / "experts")
+        tasks = [t for t in args.tasks if t not in dropped]
         runs = grid(tasks, methods, args.seeds, CURVE_STEPS if args.curves else None)
         if args.held_aside:
             for line in run_held_aside(runs, recipe, grid_cfg):
@@ -193,21 +194,20 @@ def remove_differing(out: Path, runs: Path) -> list[Run]:
     return list(redo)
 
 
-def _kept_or_said_why(task: str, experts: Path) -> bool:
-    """Whether the grid runs ``task``: a new-domain candidate whose expert fell short of the
-    published score is dropped, with one line saying so."""
+def dropped_new_domains(experts: Path) -> set[str]:
+    """The new-domain candidates the grid does not run (an expert short of the published score,
+    or others kept already), each announced in one line."""
     from smart_agents.comparison.report import new_domain_candidates
 
-    for c in new_domain_candidates(experts):
-        if c["task"] == task and c["kept"] is False:
-            print(
-                f"{task}: skipped, a dropped new-domain candidate (its expert returns "
-                f"{c['fraction']:.2f} of the published {c['published']:g}, under "
-                f"{NEW_DOMAIN_EXPERT_FRACTION}, or {NEW_DOMAINS} others are kept)",
-                flush=True,
-            )
-            return False
-    return True
+    dropped = {c["task"]: c for c in new_domain_candidates(experts) if c["kept"] is False}
+    for task, c in dropped.items():
+        print(
+            f"{task}: skipped, a dropped new-domain candidate (its expert returns "
+            f"{c['fraction']:.2f} of the published {c['published']:g}, under "
+            f"{NEW_DOMAIN_EXPERT_FRACTION}, or {NEW_DOMAINS} others are kept)",
+            flush=True,
+        )
+    return set(dropped)
 
 
 def publish_to(zoo: str | None, package_zoo: Path) -> Path | None:

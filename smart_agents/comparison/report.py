@@ -163,10 +163,10 @@ def report(out: Path, cards: Path | None = None, experts: Path | None = None) ->
             "Performance profiles (the share of a start's runs above each score, bootstrap "
             "bands): `performance_profiles.png`.",
         ]
-    curves = read_curves(out)
+    curves, held = read_curves(out), read_held_aside(out)
     if curves:
         lines += ["", "## Learning curves and each start at its own budget", ""]
-        lines += curve_section(facts, results, curves, read_held_aside(out))
+        lines += curve_section(facts, results, curves, held)
         plot_learning_curves(curves, results, out / "learning_curves.png")
     experts = experts if experts is not None else zoo_dir() / "experts"
     lines += ["", "## New unseen domains", "", *new_domain_section(facts, new_rows, experts)]
@@ -178,7 +178,7 @@ def report(out: Path, cards: Path | None = None, experts: Path | None = None) ->
         *review_targets(facts, results, curves),
     ]
     lines += ["", "## Cells run", "", *coverage(paper_scores, cell_minutes(results))]
-    lines += ["", *reviewer_coverage(curves, read_held_aside(out))]
+    lines += ["", *reviewer_coverage(curves, held)]
     lines += [
         "",
         "## Data",
@@ -209,10 +209,13 @@ def reviewer_coverage(
         "|---|---:|---:|---:|",
     ]
     for method in CURVE_METHODS:
-        for label, tasks in (("the paper's ten", PAPER_TASKS), ("new domains", NEW_DOMAIN_TASKS)):
+        for label, tasks, wanted in (
+            ("the paper's ten", PAPER_TASKS, len(PAPER_TASKS)),
+            ("new domains", NEW_DOMAIN_TASKS, NEW_DOMAINS),
+        ):
             n_curves = sum(p["method"] == method and p["task"] in tasks for p in curves)
             n_held = sum(m == method and t in tasks for t, m, _ in held)
-            want = (len(tasks) if tasks is PAPER_TASKS else NEW_DOMAINS) * len(GRID_SEEDS)
+            want = wanted * len(GRID_SEEDS)
             lines.append(f"| {method}, {label} | {n_curves} | {n_held} | {want} |")
     return lines
 
