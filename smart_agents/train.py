@@ -458,6 +458,15 @@ def load_optimizer(
 # -- the trainer ---------------------------------------------------------------------------
 
 
+def _leave_stop_signals_to_the_trainer(_worker_id: int) -> None:
+    """A DataLoader worker ignores SIGTERM and SIGINT: sent to the whole process group (a
+    scheduler's preemption, ``kill -- -PGID``, Ctrl-C), they would end the workers first, and
+    the trainer would fail on a dead worker instead of saving its state. A worker still ends
+    with the trainer: torch's workers watch their parent."""
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, signal.SIG_IGN)
+
+
 class Trainer:
     """Trains ``model`` on windows from ``dataset`` with ``objective``; see the module docstring.
 
@@ -867,7 +876,11 @@ class Trainer:
         if workers > 0:
             # One loader spans the whole run; persistent workers keep it so across epochs of
             # the DataLoader's own (Subset) iteration too.
-            more = {"prefetch_factor": auto["prefetch_factor"], "persistent_workers": True}
+            more = {
+                "prefetch_factor": auto["prefetch_factor"],
+                "persistent_workers": True,
+                "worker_init_fn": _leave_stop_signals_to_the_trainer,
+            }
         return DataLoader(
             Subset(self.dataset, range(start, stop)),
             batch_size=self.local_batch,

@@ -618,3 +618,28 @@ def test_ddp_looks_for_unused_parameters_only_where_the_objective_leaves_some(da
         unused
     )
     assert not any(n.startswith(("bc_head", "blocks", "obs_tokenizer")) for n in unused)
+
+
+def test_a_sigterm_to_the_whole_process_group_saves_the_state_with_loader_workers(
+    datasets, tmp_path
+):
+    # A scheduler's preemption signals every process of the job, DataLoader workers too: the
+    # trainer must still save its state and say how to resume, not fail on a dead worker.
+    args = _common(datasets, tmp_path)
+    args[args.index("--num-workers") + 1] = "1"
+    proc = subprocess.Popen(
+        _cli(*args),
+        env=_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    _wait_for_checkpoint(proc, tmp_path, min_step=3)
+    os.killpg(proc.pid, signal.SIGTERM)
+    proc.wait(timeout=60)
+    stderr = proc.stderr.read()
+    assert proc.returncode == 130, stderr
+    assert "--resume" in proc.stdout.read()
+    assert "DataLoader worker" not in stderr
+    assert json.loads((tmp_path / "resume" / "state.json").read_text())["step"] < 30
