@@ -646,6 +646,7 @@ def write_report(out: str | os.PathLike, grid: str | os.PathLike = "results") ->
     """``<out>/report.md`` and the figures, from the cells there, the grid's ``sac-cnn`` cells
     and the anchors."""
     out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
     found = collect(out)
     anchors = load_anchors(out)
     methods = anchors.get("methods", {})
@@ -728,7 +729,6 @@ def write_report(out: str | os.PathLike, grid: str | os.PathLike = "results") ->
     ]
     plot_curves(found, anchors, out)
     path = out / "report.md"
-    path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines))
     return path
 

@@ -261,3 +261,13 @@ def test_the_command_refuses_the_reserved_task_in_one_line(capsys, tmp_path):
     err = capsys.readouterr().err
     assert code == 2 and "reserved" in err and "Traceback" not in err
     assert len(err.strip().splitlines()) == 1
+
+
+def test_the_report_of_a_fresh_folder_shows_the_anchors_and_no_cells(capsys, tmp_path):
+    out = tmp_path / "fresh" / "online"
+    assert cli.main(["online", "--report", "--out", str(out), "--grid", str(tmp_path)]) == 0
+    report = (out / "report.md").read_text()
+    (row,) = [line for line in report.splitlines() if line.startswith("| walker-walk")]
+    assert "403 ± 24" in row  # the checkout's anchors beside an empty study
+    assert "random-init wrapper on 0 of 0" in report
+    assert (out / "curves_env_steps.png").stat().st_size > 0
