@@ -323,17 +323,19 @@ class Interrupted(RuntimeError):
     """Raised by ``run_cell(interrupt_at=...)``, as a kill would stop it (tests of resuming)."""
 
 
-def _curve_callback(every: int, evaluate, curve: list, curve_path: Path, interrupt_at):
+def _curve_callback(every: int, evaluate, curve: list, curve_path: Path, interrupt_at, bar):
     from stable_baselines3.common.callbacks import BaseCallback
 
     class CurveCallback(BaseCallback):
-        """Evaluates every ``every`` agent steps and keeps the curve on disk."""
+        """Evaluates every ``every`` agent steps, keeps the curve on disk and moves ``bar``."""
 
         def _on_step(self) -> bool:
             steps = self.model.num_timesteps
+            bar.update(steps - bar.n)
             if steps % every == 0 and all(p["agent_steps"] != steps for p in curve):
                 curve.append({"agent_steps": steps, **evaluate(self.model)})
                 atomic_write_json(curve_path, curve)
+                bar.set_postfix_str(f"return {curve[-1]['mean']:.1f}")
             if interrupt_at is not None and steps >= interrupt_at:
                 raise Interrupted(f"interrupted at agent step {steps}")
             return True
@@ -350,12 +352,15 @@ def run_cell(
     *,
     final: bool = True,
     interrupt_at: int | None = None,
+    progress: bool = False,
 ) -> dict[str, Any]:
     """Train and evaluate one cell, resuming its saved state if any; writes its results.json
     (only once whole) and returns it. ``final``: the 50 fresh final episodes (a features choice
-    skips them). ``interrupt_at``: stop like a kill after that many agent steps (tests)."""
+    skips them). ``interrupt_at``: stop like a kill after that many agent steps (tests).
+    ``progress``: a bar of agent steps, with the last curve point's return."""
     from stable_baselines3 import SAC
     from stable_baselines3.common.callbacks import CallbackList
+    from tqdm.auto import tqdm
 
     from smart_agents.baselines.sac_resume import (
         RESUME_DIR,
@@ -418,8 +423,16 @@ def run_cell(
         point["train_wall_s"] = round(resume.wall_time() - evals, 2)
         return point
 
+    bar = tqdm(
+        total=agent_steps,
+        initial=model.num_timesteps,
+        desc=f"{cell.task} {cell.arm} seed {cell.seed}",
+        unit="step",
+        disable=not progress,
+        dynamic_ncols=True,
+    )
     callbacks = CallbackList(
-        [resume, _curve_callback(every, evaluate, curve, curve_path, interrupt_at)]
+        [resume, _curve_callback(every, evaluate, curve, curve_path, interrupt_at, bar)]
     )
     left = agent_steps - model.num_timesteps
     try:
@@ -429,6 +442,8 @@ def run_cell(
         venv.close()
         evaluator.close()
         raise
+    finally:
+        bar.close()
     wall = resume.wall_time() if left > 0 else wall_before
     eval_total = sum(p["eval_s"] for p in curve)
     final_eval = None
@@ -506,7 +521,7 @@ def run_study(cfg: StudyConfig, *, progress: bool = True) -> list[dict[str, Any]
             if not mine or (cell.folder(cfg.out) / RESULTS).is_file():
                 continue
             t0 = time.perf_counter()
-            result = run_cell(cell, cfg, features, cfg.out, cfg.runs)
+            result = run_cell(cell, cfg, features, cfg.out, cfg.runs, progress=progress)
             done.append(result)
             if progress:
                 final = result["final"]
@@ -525,6 +540,8 @@ def choose_features(
     task: str = CHOICE_TASK,
     seeds: Sequence[int] = CHOICE_SEEDS,
     budget: int = CHOICE_BUDGET,
+    *,
+    progress: bool = True,
 ) -> dict[str, Any]:
     """Compare "frame" and "context" smart-exploratory features on held-aside ``seeds`` of
     ``task`` at ``budget`` env steps, by the mean over seeds of the last curve point (no final
@@ -573,7 +590,9 @@ def choose_features(
                     )
             else:
                 runs = Path(cfg.runs) / "features-choice" / features
-                result = run_cell(cell, short, features, out, runs, final=False)
+                result = run_cell(
+                    cell, short, features, out, runs, final=False, progress=progress
+                )
             lasts.append(result["curve"][-1]["mean"])
         scores[features] = float(np.mean(lasts))
         cells_run[features] = lasts

@@ -173,7 +173,7 @@ def test_a_killed_features_cell_resumes_and_ends_as_an_uninterrupted_one(tmp_pat
     assert _same_policy(cell, tmp_path / "ra", tmp_path / "rb")
 
 
-def test_a_features_cell_runs_on_frozen_features_of_pixel_frames(tmp_path):
+def test_a_features_cell_runs_on_frozen_features_of_pixel_frames(tmp_path, capsys):
     cfg = _quick(
         tmp_path,
         budget=40,
@@ -185,8 +185,10 @@ def test_a_features_cell_runs_on_frozen_features_of_pixel_frames(tmp_path):
         learning_starts=5,
     )
     cell = Cell("finger-spin", "random-init", 0)
-    result = run_cell(cell, cfg, "context", cfg.out, cfg.runs)
+    result = run_cell(cell, cfg, "context", cfg.out, cfg.runs, progress=True)
     assert result["features"] == "context" and result["scratch"] and result["agent_steps"] == 10
+    bar = capsys.readouterr().err  # agent steps, with the curve point's return
+    assert "finger-spin random-init seed 0" in bar and "10/10" in bar and "return " in bar
     assert result["provenance"]["features_precision"] in ("fp32", "bf16")
     assert json.loads((cell.folder(cfg.out) / "results.json").read_text()) == result
 
