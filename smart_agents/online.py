@@ -590,9 +590,7 @@ def choose_features(
                     )
             else:
                 runs = Path(cfg.runs) / "features-choice" / features
-                result = run_cell(
-                    cell, short, features, out, runs, final=False, progress=progress
-                )
+                result = run_cell(cell, short, features, out, runs, final=False, progress=progress)
             lasts.append(result["curve"][-1]["mean"])
         scores[features] = float(np.mean(lasts))
         cells_run[features] = lasts
