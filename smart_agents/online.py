@@ -649,10 +649,11 @@ def grid_cells(grid: str | os.PathLike, task: str) -> list[float]:
 def _fmt(values: Sequence[float]) -> str:
     if not values:
         return "-"
+    if len(values) == 1:  # one seed has no spread to show
+        return f"{values[0]:.0f} [1]"
     # The sample std (ddof 1), as the comparison's report gives it: three seeds' population std
     # reads ~18% too small.
-    std = float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
-    return f"{np.mean(values):.0f} ± {std:.0f} [{len(values)}]"
+    return f"{np.mean(values):.0f} ± {np.std(values, ddof=1):.0f} [{len(values)}]"
 
 
 def _final_means(results: list[dict[str, Any]]) -> list[float]:

@@ -251,6 +251,15 @@ def test_the_report_puts_the_anchors_beside_our_cells(tmp_path):
     # The sample std over seeds: 500 and 520 give 14, not the population's 10.
     assert "510 ± 14 [2]" in row and "110 ± 14 [2]" in row and "403 ± 24" in row
     assert "random-init wrapper on 1 of 1" in report
+    (ours,) = [r for r in (out / "walker-walk" / "smart-exploratory").glob("seed1/results.json")]
+    ours.unlink()
+    (row,) = [
+        line
+        for line in write_report(out, grid=tmp_path / "no-grid").read_text().splitlines()
+        if line.startswith("| walker-walk")
+    ]
+    assert "| 500 [1] |" in row  # one seed: no spread shown
+    report = write_report(out, grid=tmp_path / "no-grid").read_text()
     assert "pixel SAC on 1 of 1" in report and "CURL on 1 of 1" in report
     assert "DrQ on 0 of 1" in report
     assert "action repeats" in report
