@@ -50,6 +50,7 @@ import numpy as np
 import torch
 
 from smart_agents.catalog import get_task
+from smart_agents.comparison.results import read_cell
 from smart_agents.files import atomic_write_json, exclusive_lock
 
 TASKS = ("cartpole-swingup", "finger-spin", "walker-walk", "cheetah-run", "reacher-easy")
@@ -655,7 +656,7 @@ def grid_cells(grid: str | os.PathLike, task: str) -> list[float]:
     """Final mean returns of the comparison grid's ``sac-cnn`` cells of ``task``."""
     means = []
     for path in sorted((Path(grid) / task / GRID_ARM).glob(f"seed*/{RESULTS}")):
-        data = json.loads(path.read_text())
+        data = read_cell(path)  # a truncated or foreign grid cell is named, not a KeyError
         means.append(float(data["results"][GRID_ARM]["mean"]))
     return means
 

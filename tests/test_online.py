@@ -297,3 +297,14 @@ def test_the_report_names_a_truncated_cell_in_one_line(capsys, tmp_path):
     err = capsys.readouterr().err
     assert code == 2 and str(path) in err and "Traceback" not in err
     assert len(err.strip().splitlines()) == 1
+
+
+def test_the_report_names_a_truncated_grid_cell_in_one_line(capsys, tmp_path):
+    grid = tmp_path / "grid"
+    path = grid / "walker-walk" / online.GRID_ARM / "seed0" / "results.json"
+    path.parent.mkdir(parents=True)
+    path.write_text('{"task": "walker-walk", "method": "sac')  # a grid cell cut off mid-write
+    code = cli.main(["online", "--report", "--out", str(tmp_path / "out"), "--grid", str(grid)])
+    err = capsys.readouterr().err
+    assert code == 2 and str(path) in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1
