@@ -23,7 +23,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from smart_agents.data.action_space import ActionSpaceLayout
-from smart_agents.files import atomic_write, atomic_write_text
+from smart_agents.files import atomic_write, atomic_write_text, read_json_object
 from smart_agents.model import ControlTransformer, ControlTransformerConfig
 
 FORMAT = "smart-agents/control-transformer"
@@ -209,12 +209,7 @@ def read_config_json(directory: str | os.PathLike) -> tuple[dict[str, Any], str]
         raise CheckpointError(
             f"{path}: not found (a checkpoint folder holds {CONFIG_NAME} and {WEIGHTS_NAME})"
         )
-    try:
-        raw = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise CheckpointError(f"{path}: not valid JSON ({exc})") from exc
-    if not isinstance(raw, dict):
-        raise CheckpointError(f"{path}: must hold a JSON object")
+    raw = read_json_object(path, CheckpointError)
     return raw, str(path)
 
 

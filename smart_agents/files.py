@@ -1,4 +1,4 @@
-"""Files that are never half-written, their sha256, and how two JSON records differ.
+"""Files that are never half-written, their sha256, JSON records read back, and how two differ.
 
 Every file the library writes for later reading (checkpoints, datasets' JSON, the zoo registry,
 results, resume state) goes through :func:`atomic_write`: the bytes go to a temporary file in the
@@ -135,6 +135,22 @@ def sha256_file(path: str | os.PathLike, *more: str | os.PathLike) -> str:
     return digest.hexdigest()
 
 
+def read_json_object(
+    path: str | os.PathLike, error: type[Exception] = ValueError, hint: str = ""
+) -> dict[str, Any]:
+    """The JSON object in ``path``, or ``error`` naming the file: a truncated file (a writer
+    killed before :func:`atomic_write` existed, or a copy cut short) would else surface as a bare
+    JSON message with no path. ``hint`` ends the message with what to do about it."""
+    path = Path(path)
+    try:
+        payload = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise error(f"{path}: not valid JSON ({exc.msg}, line {exc.lineno}){hint}") from None
+    if not isinstance(payload, dict):
+        raise error(f"{path}: must hold a JSON object{hint}")
+    return payload
+
+
 def json_differences(a: Any, b: Any, prefix: str = "") -> dict[str, tuple[Any, Any]]:
     """Every leaf where two JSON-like values differ, ``{dotted path: (a's, b's)}``, in sorted
     key order; lists of one length are compared item by item, anything else as a whole."""
@@ -160,6 +176,7 @@ __all__ = [
     "fsync_dir",
     "json_differences",
     "last_replaced",
+    "read_json_object",
     "replace_dir",
     "sha256_file",
 ]

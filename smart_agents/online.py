@@ -51,7 +51,7 @@ import torch
 
 from smart_agents.catalog import get_task
 from smart_agents.comparison.results import read_cell
-from smart_agents.files import atomic_write_json, exclusive_lock
+from smart_agents.files import atomic_write_json, exclusive_lock, read_json_object
 
 TASKS = ("cartpole-swingup", "finger-spin", "walker-walk", "cheetah-run", "reacher-easy")
 RESERVED = ("ball_in_cup-catch",)  # held out of every study: never run, tuned or reported
@@ -639,15 +639,9 @@ def collect(out: str | os.PathLike) -> dict[tuple[str, str], list[dict[str, Any]
 
 
 def _read_cell(path: Path) -> dict[str, Any]:
-    """A cell's results, or an error naming the file: a truncated one would else read as a
-    bare JSON message with no path."""
-    try:
-        payload = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ValueError(
-            f"{path}: not valid JSON ({exc.msg}, line {exc.lineno}); delete it and rerun the cell"
-        ) from None
-    if not isinstance(payload, dict) or not isinstance(payload.get("final", {}), dict):
+    """A cell's results, or an error naming the file."""
+    payload = read_json_object(path, hint=": delete it and rerun the cell")
+    if not isinstance(payload.get("final", {}), dict):
         raise ValueError(f"{path}: not a study cell's results")
     return payload
 

@@ -1,7 +1,9 @@
-"""Atomic writes, folder swaps, sha256 and JSON differences: never a half-written file or
-folder, one digest for one or several files, every differing field named."""
+"""Atomic writes, folder swaps, sha256, JSON read back and JSON differences: never a
+half-written file or folder, one digest for one or several files, a bad record named by its
+file, every differing field named."""
 
 import hashlib
+import re
 
 import pytest
 
@@ -12,6 +14,7 @@ from smart_agents.files import (
     exclusive_lock,
     json_differences,
     last_replaced,
+    read_json_object,
     replace_dir,
     sha256_file,
 )
@@ -118,3 +121,26 @@ def test_a_folder_swap_killed_half_way_leaves_the_old_folder_as_the_last_whole_o
     assert (final / "state.json").read_text() == "2" and not (tmp_path / "resume.old").exists()
     final.rename(tmp_path / "resume.old")  # killed between replace_dir's two renames
     assert last_replaced(final, "state.json") == tmp_path / "resume.old"
+
+
+class _RecordError(ValueError):
+    pass
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("", "not valid JSON"),
+        ('{"a": 1', r"not valid JSON \(.*line 1\)"),
+        ("[1, 2]", "must hold a JSON object"),
+    ],
+)
+def test_a_record_that_is_not_a_json_object_raises_the_callers_error_naming_its_file(
+    tmp_path, text, message
+):
+    path = tmp_path / "cell.json"
+    path.write_text(text)
+    with pytest.raises(_RecordError, match=f"^{re.escape(str(path))}: {message}.*: run it again$"):
+        read_json_object(path, _RecordError, ": run it again")
+    path.write_text('{"a": [1, 2]}')
+    assert read_json_object(path, _RecordError) == {"a": [1, 2]}

@@ -13,6 +13,7 @@ import numpy as np
 
 from smart_agents.checkpoint import CONFIG_NAME, read_config_json
 from smart_agents.comparison.spec import CURVES, METHODS, RECIPE_ADDED, Run
+from smart_agents.files import read_json_object
 from smart_agents.finetune import RECIPE_FAMILY, Recipe
 
 RESULTS = "results.json"
@@ -52,13 +53,9 @@ def read_cell(path: str | Path) -> dict[str, Any]:
     method, and for a learning curve's run a score at each budget. A file that is truncated,
     empty or foreign raises :class:`ResultsError` naming it."""
     path = Path(path)
-    try:
-        payload = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ResultsError(
-            f"{path}: not valid JSON ({exc.msg}, line {exc.lineno}): a cell killed while it was "
-            "written? delete the file and run the cell again"
-        ) from None
+    payload = read_json_object(
+        path, ResultsError, ": a cell killed while it was written? delete it and run the cell again"
+    )
     _check_fields(payload, CELL_FIELDS, path, "")
     if payload["method"] not in METHODS:
         raise ResultsError(f"{path}: unknown method {payload['method']!r}")
@@ -126,13 +123,8 @@ def read_held_aside(out: Path) -> dict[tuple[str, str, int], dict[str, Any]]:
     """{(task, method, seed): held_aside.json payload} of the grid cells scored held-aside."""
     found = {}
     for path in sorted(out.glob(f"*/*/seed*/{HELD_ASIDE}")):
-        try:
-            payload = json.loads(path.read_text())
-        except json.JSONDecodeError:
-            raise ResultsError(
-                f"{path}: not valid JSON: delete it and score the cell again"
-            ) from None
-        if not isinstance(payload, dict) or "held_aside" not in payload:
+        payload = read_json_object(path, ResultsError, ": delete it and score the cell again")
+        if "held_aside" not in payload:
             raise ResultsError(f"{path}: no 'held_aside' score")
         _check_fields(payload["held_aside"], SCORE_FIELDS, path, "held_aside: ")
         found[(payload["task"], payload["method"], int(payload["seed"]))] = payload
