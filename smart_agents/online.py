@@ -655,6 +655,22 @@ def grid_cells(grid: str | os.PathLike, task: str) -> list[float]:
     return means
 
 
+# The issue's targets for smart-exploratory's features: tasks of the five won against each.
+TARGETS = {
+    "random-init": ("the random-init wrapper", "target", 4),
+    "pixel-sac": ("published pixel SAC", "target", 5),
+    "curl": ("published CURL", "target", 3),
+    "drq": ("published DrQ", "moonshot", 2),
+}
+
+
+def target_verdict(wins: int, need: int, judged: bool) -> str:
+    """A target's verdict, given only once every task has every seed."""
+    if not judged:
+        return f"not judged yet (fewer than {len(SEEDS)} seeds)"
+    return "**met**" if wins >= need else "**missed**"
+
+
 def _fmt(values: Sequence[float]) -> str:
     if not values:
         return "-"
@@ -714,18 +730,25 @@ def write_report(out: str | os.PathLike, grid: str | os.PathLike = "results") ->
                 if scores.get(key) is not None:
                     counted[key] += 1
                     wins[key] += ours_mean > scores[key][0]
+
+    def whole(arm: str) -> bool:  # every task has every seed: a target can be judged
+        return all(len(found.get((t, arm), [])) >= len(SEEDS) for t in TASKS)
+
+    judged = {key: whole("smart-exploratory") for key in wins}
+    judged["random-init"] = judged["random-init"] and whole("random-init")
     lines += [
         "",
         "Targets (smart-exploratory's seed mean at 100K environment steps; counted over the "
         "tasks that have both figures):",
         "",
-        f"- beats the random-init wrapper on {wins['random-init']} of {counted['random-init']} "
-        "tasks (target: 4 of 5)",
-        f"- beats published pixel SAC on {wins['pixel-sac']} of {counted['pixel-sac']} (target: 5 of 5)",
-        f"- beats published CURL on {wins['curl']} of {counted['curl']} (target: 3 of 5)",
-        f"- beats published DrQ on {wins['drq']} of {counted['drq']} (moonshot: 2 of 5)",
-        "",
     ]
+    for key, (what, kind, need) in TARGETS.items():
+        verdict = target_verdict(wins[key], need, judged[key])
+        lines.append(
+            f"- beats {what} on {wins[key]} of {counted[key]} tasks ({kind}: {need} of "
+            f"{len(TASKS)}): {verdict}"
+        )
+    lines.append("")
     whole = [r for rs in found.values() for r in rs]
     budgets = sorted({r.get("budget_env_steps") for r in whole} - {None})
     if budgets:

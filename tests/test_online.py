@@ -267,9 +267,33 @@ def test_the_report_puts_the_anchors_beside_our_cells(tmp_path):
     report = write_report(out, grid=tmp_path / "no-grid").read_text()
     assert "pixel SAC on 1 of 1" in report and "CURL on 1 of 1" in report
     assert "DrQ on 0 of 1" in report
+    assert "not judged yet" in report and "**met**" not in report  # one task, two seeds
     assert "action repeats" in report
     assert (out / "curves_env_steps.png").stat().st_size > 0
     assert (out / "curves_wall_clock.png").stat().st_size > 0
+
+
+def test_targets_are_judged_only_once_every_task_has_every_seed(tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    shutil.copy(ANCHORS, out / "anchors.json")
+    for task in online.TASKS:
+        for seed in online.SEEDS:
+            for arm, value in (("smart-exploratory", 500.0), ("random-init", 100.0)):
+                path = Cell(task, arm, seed).folder(out) / "results.json"
+                path.parent.mkdir(parents=True)
+                path.write_text(json.dumps(_fake_result(task, arm, seed, value)))
+    lines = write_report(out, grid=tmp_path / "no-grid").read_text().splitlines()
+    (rand,) = [line for line in lines if "random-init wrapper on" in line]
+    assert rand.endswith("on 5 of 5 tasks (target: 4 of 5): **met**")
+    (drq,) = [line for line in lines if "published DrQ on" in line]
+    assert drq.endswith("(moonshot: 2 of 5): **missed**")  # 500 beats DrQ on cheetah-run only
+    (Cell("reacher-easy", "random-init", 2).folder(out) / "results.json").unlink()
+    lines = write_report(out, grid=tmp_path / "no-grid").read_text().splitlines()
+    (rand,) = [line for line in lines if "random-init wrapper on" in line]
+    assert "not judged yet" in rand
+    (curl,) = [line for line in lines if "published CURL on" in line]
+    assert "**" in curl  # smart-exploratory still has every seed: its anchors are judged
 
 
 def test_the_command_refuses_the_reserved_task_in_one_line(capsys, tmp_path):
