@@ -708,8 +708,8 @@ def write_report(out: str | os.PathLike, grid: str | os.PathLike = "results") ->
         "| " + " | ".join(head) + " |",
         "|" + "---|" * len(head),
     ]
-    wins = {"random-init": 0, "pixel-sac": 0, "curl": 0, "drq": 0}
-    counted = {k: 0 for k in wins}
+    wins, counted = dict.fromkeys(TARGETS, 0), dict.fromkeys(TARGETS, 0)
+    published = [key for key in TARGETS if key != "random-init"]
     for task in TASKS:
         row = [task]
         means = {arm: _final_means(found.get((task, arm), [])) for arm in arms}
@@ -726,16 +726,16 @@ def write_report(out: str | os.PathLike, grid: str | os.PathLike = "results") ->
             if means["random-init"]:
                 counted["random-init"] += 1
                 wins["random-init"] += ours_mean > float(np.mean(means["random-init"]))
-            for key in ("pixel-sac", "curl", "drq"):
+            for key in published:
                 if scores.get(key) is not None:
                     counted[key] += 1
                     wins[key] += ours_mean > scores[key][0]
 
-    def whole(arm: str) -> bool:  # every task has every seed: a target can be judged
+    def every_seed(arm: str) -> bool:  # every task has every seed: a target can be judged
         return all(len(found.get((t, arm), [])) >= len(SEEDS) for t in TASKS)
 
-    judged = {key: whole("smart-exploratory") for key in wins}
-    judged["random-init"] = judged["random-init"] and whole("random-init")
+    judged = dict.fromkeys(TARGETS, every_seed("smart-exploratory"))
+    judged["random-init"] = judged["random-init"] and every_seed("random-init")
     lines += [
         "",
         "Targets (smart-exploratory's seed mean at 100K environment steps; counted over the "
@@ -749,17 +749,17 @@ def write_report(out: str | os.PathLike, grid: str | os.PathLike = "results") ->
             f"{len(TASKS)}): {verdict}"
         )
     lines.append("")
-    whole = [r for rs in found.values() for r in rs]
-    budgets = sorted({r.get("budget_env_steps") for r in whole} - {None})
+    cells = [r for rs in found.values() for r in rs]
+    budgets = sorted({r.get("budget_env_steps") for r in cells} - {None})
     if budgets:
         lines.append(f"Cell budgets: {', '.join(f'{b:,}' for b in budgets)} environment steps.")
-    if whole:
-        minutes = [r["train_wall_time_s"] / 60 for r in whole]
-        cpus = sorted({str(r["provenance"]["cpu"]["model"]) for r in whole})
+    if cells:
+        minutes = [r["train_wall_time_s"] / 60 for r in cells]
+        cpus = sorted({str(r["provenance"]["cpu"]["model"]) for r in cells})
         lines.append(
-            f"{len(whole)} whole cells; training minutes per cell {min(minutes):.1f}-"
+            f"{len(cells)} whole cells; training minutes per cell {min(minutes):.1f}-"
             f"{max(minutes):.1f} (CPU: {', '.join(cpus)}; threads "
-            f"{sorted({r['provenance']['threads'] for r in whole})})."
+            f"{sorted({r['provenance']['threads'] for r in cells})})."
         )
     choice = out / CHOICE_FILE
     if choice.is_file():
