@@ -279,3 +279,39 @@ def test_rerun_differing_removes_both_arms_and_every_start_on_a_removed_scratch(
         assert (Run(task, method, 0).folder(out) / RESULTS).is_file() == kept
         assert Run(task, method, 0).folder(runs).is_dir() == kept
     assert remove_differing(out, runs) == []  # nothing differs any more
+
+
+def test_the_curve_targets_are_judged_only_on_every_seed_of_every_task(tmp_path):
+    from smart_agents.catalog import NEW_DOMAIN_TASKS, PAPER_TASKS
+    from smart_agents.comparison.report import SLOW, curve_section, review_targets
+    from smart_agents.comparison.results import read_curves, read_held_aside, read_results
+
+    out = tmp_path / "results"
+    tasks = [*PAPER_TASKS, *NEW_DOMAIN_TASKS[:3]]  # the 13 the targets count
+
+    def scratch_curve(task, seed):
+        budgets = {
+            str(b): {"eval": _score(task, 0.1), "held_aside": _score(task, 0.1)}
+            for b in (500, 1000, 2000, 4000)
+        }
+        _cell(out, task, "bc-scratch", seed, 0.1, steps=4000, budgets=budgets)
+
+    def target_line():
+        facts: dict = {}
+        curve_section(facts, read_results(out), read_curves(out), read_held_aside(out))
+        line = next(x for x in review_targets(facts, [], read_curves(out)) if "twice" in x)
+        return facts[SLOW], line
+
+    for task in tasks:
+        for seed in GRID_SEEDS:
+            _cell(out, task, "bc-smart-exploratory", seed, 0.5)
+        scratch_curve(task, 0)
+    slow, line = target_line()
+    # Seed 0 of every task: Scratch never reaches 0.5, but one seed is not the target's figure.
+    assert slow == {"tasks": 13, "of": 13, "whole": 0}
+    assert "13 of 13 tasks with curves, 0 with every seed (**not measured yet**)" in line
+    for task in tasks:
+        for seed in GRID_SEEDS[1:]:
+            scratch_curve(task, seed)
+    slow, line = target_line()
+    assert slow["whole"] == 13 and "(**met**)" in line

@@ -615,7 +615,7 @@ def comparison_lines(
             f"| {name} | {stats.iqm_estimate(matrix)} | {stats.mean_estimate(matrix)} | "
             f"{_share(stats.failure_share(rets, experts))} |"
         )
-    facts[label] = {"poi": (poi, poi_t), "iqm": (iqm_diff, iqm_t)}
+    facts[label] = {"poi": (poi, poi_t), "iqm": (iqm_diff, iqm_t), "tasks": len(tasks)}
     lines += [
         "",
         f"- {names[0]} over {names[1]}: probability of improvement {poi}, tasks resampled "
@@ -768,7 +768,7 @@ def curve_section(
         "|---|---|---|---|---|---|",
     ]
     chosen: dict[tuple[str, str], str] = {}
-    slow = []
+    slow, whole = [], 0  # whole: tasks whose Scratch curve and target have every seed
     for task in tasks:
         row = [task]
         for method in (base, ours):
@@ -788,19 +788,22 @@ def curve_section(
         target = [
             grid[(task, ours, s)]["normalized_score"] for s in GRID_SEEDS if (task, ours, s) in grid
         ]
-        curve = {b: float(np.mean(v)) for b, v in _curve_means(curves, task, base).items()}
+        base_means = _curve_means(curves, task, base)
+        curve = {b: float(np.mean(v)) for b, v in base_means.items()}
         if target and curve:
             reach = steps_to_reach(curve, float(np.mean(target)))
             row.append(f"{reach}" if reach else f"not within {max(curve)}")
             slow.append(reach is None or reach > 2 * 1000)
+            seeds = [len(target), *(len(v) for v in base_means.values())]
+            whole += min(seeds) >= len(GRID_SEEDS)
         else:
             row.append("-")
         lines.append("| " + " | ".join(row) + " |")
-    facts[SLOW] = {"tasks": sum(slow), "of": len(slow)}
+    facts[SLOW] = {"tasks": sum(slow), "of": len(slow), "whole": whole}
     lines += [
         "",
         f"- Scratch needs more than twice the pretrained start's steps to reach its "
-        f"1,000-step score on {sum(slow)} of {len(slow)} tasks.",
+        f"1,000-step score on {sum(slow)} of {len(slow)} tasks ({whole} with every seed).",
     ]
     if held:
         same = sum(bool(p.get("reproduces_cell")) for p in held.values())
@@ -985,13 +988,14 @@ def review_targets(
     one whose cells are not in yet says so."""
     lines = []
     own = facts.get(OWN_BUDGET_LABEL)
-    if own is None:
+    if own is None or own["tasks"] < ALL_TASKS:  # over all 13 tasks, or not yet
         lines.append(
             _verdict_line(
                 "at each start's own budget, smart-exploratory's probability of improvement over "
                 "Scratch above 0.5 with its 95% interval's lower bound above 0.5",
                 None,
-                f"{len(curves)} learning-curve runs are in",
+                f"{len(curves)} learning-curve runs are in, "
+                f"{0 if own is None else own['tasks']} of {ALL_TASKS} tasks with both budgets",
             )
         )
     else:
@@ -1018,10 +1022,14 @@ def review_targets(
         _verdict_line(
             f"Scratch needs more than twice the pretrained start's steps on at least "
             f"{SLOW_TASKS_NEEDED} of {ALL_TASKS} tasks",
-            None if slow is None or slow["of"] < ALL_TASKS else slow["tasks"] >= SLOW_TASKS_NEEDED,
+            # Judged on three-seed curves only: a task with fewer seeds is not in yet.
+            None
+            if slow is None or slow["whole"] < ALL_TASKS
+            else slow["tasks"] >= SLOW_TASKS_NEEDED,
             "no curves yet"
             if slow is None
-            else f"{slow['tasks']} of {slow['of']} tasks with curves",
+            else f"{slow['tasks']} of {slow['of']} tasks with curves, {slow['whole']} with "
+            "every seed",
         )
     )
     new = facts.get(NEW_DOMAIN, {"kept": [], "whole": [], "wins": []})
