@@ -30,6 +30,8 @@ import json
 import sys
 from collections.abc import Callable, Iterator
 
+from smart_agents import provenance
+
 # The argument types and the user-error class every command uses (imported by name here).
 from smart_agents.arguments import (  # noqa: F401
     TRAIN_CHECKS,
@@ -632,6 +634,9 @@ def describe(exc: BaseException) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    # Read (and cached) now: a long run's results record the commit of the code it loaded, not
+    # the HEAD of when it finishes.
+    provenance.commit()
     try:
         return int(args.func(args) or 0)
     except Exception as exc:

@@ -199,3 +199,14 @@ def test_evaluate_shows_episodes_done(capsys, tmp_path):
     assert json.loads(captured.out.splitlines()[-1])["lengths"] == [3, 3]
     assert cli.main([*argv, "--quiet"]) == 0
     assert "2/2" not in capsys.readouterr().err
+
+
+def test_a_command_records_the_commit_it_started_from(capsys):
+    from smart_agents import provenance
+
+    provenance.commit.cache_clear()
+    assert cli.main(["zoo", "list"]) == 0
+    # Read when the command starts: a results file written hours later by the same process
+    # names the code it loaded, whatever HEAD is by then.
+    assert provenance.commit.cache_info().currsize == 1
+    assert provenance.commit() == provenance.commit.__wrapped__()
