@@ -92,8 +92,17 @@ def test_a_start_s_budget_is_chosen_on_held_aside_episodes_never_on_the_final_on
             for s in GRID_SEEDS
         }
 
-    candidates = {"500": cand(0.6, 0.1), "4000": cand(0.5, 0.9), "2000": {0: cand(0.9, 0.9)[0]}}
-    assert own_budget(candidates) == "500"  # 2000 lacks seeds; 4000 is best only on the final
+    candidates = {
+        "500": cand(0.6, 0.1),
+        "1000": cand(0.2, 0.2),
+        "2000": cand(0.3, 0.3),
+        "4000": cand(0.5, 0.9),
+        "1000 (cell)": cand(0.4, 0.4),
+    }
+    assert own_budget(candidates) == "500"  # 4000 is best only on the final episodes
+    # Chosen among every candidate or not at all: 2000 with one seed would make it too soon.
+    assert own_budget({**candidates, "2000": {0: cand(0.9, 0.9)[0]}}) is None
+    assert own_budget({"1000 (cell)": cand(0.4, 0.4)}) is None  # a grid cell without its curve
     assert own_budget({}) is None
     assert steps_to_reach({500: 0.2, 1000: 0.4, 2000: 0.6}, 0.5) == 2000
     assert steps_to_reach({500: 0.2}, 0.5) is None
@@ -104,8 +113,10 @@ def test_the_report_gives_rliable_statistics_and_each_start_at_its_own_budget(tm
     for i, task in enumerate(TASKS):
         for seed in GRID_SEEDS:
             base = 0.2 + 0.1 * i + 0.01 * seed
-            _cell(out, task, "bc-scratch", seed, base)
-            folder = _cell(out, task, "bc-smart-exploratory", seed, base + 0.2)
+            folders = {
+                "bc-scratch": _cell(out, task, "bc-scratch", seed, base),
+                "bc-smart-exploratory": _cell(out, task, "bc-smart-exploratory", seed, base + 0.2),
+            }
             for method, gain in (("bc-scratch", 0.0), ("bc-smart-exploratory", 0.2)):
                 # Scratch catches up by 4,000 steps on the first task only.
                 late = 0.25 if (method, i) == ("bc-scratch", 0) else 0.0
@@ -117,15 +128,16 @@ def test_the_report_gives_rliable_statistics_and_each_start_at_its_own_budget(tm
                     for b in (500, 1000, 2000, 4000)
                 }
                 _cell(out, task, method, seed, base + gain, steps=4000, budgets=budgets)
-            held = {
-                "task": task,
-                "method": "bc-smart-exploratory",
-                "seed": seed,
-                "held_aside": _score(task, base + 0.2),
-                "eval": _score(task, base + 0.2),
-                "reproduces_cell": i > 0,
-            }
-            (folder / HELD_ASIDE).write_text(json.dumps(held))
+            for method, gain in (("bc-scratch", 0.0), ("bc-smart-exploratory", 0.2)):
+                held = {
+                    "task": task,
+                    "method": method,
+                    "seed": seed,
+                    "held_aside": _score(task, base + gain),
+                    "eval": _score(task, base + gain),
+                    "reproduces_cell": i > 0,
+                }
+                (folders[method] / HELD_ASIDE).write_text(json.dumps(held))
     text = report(out).read_text()
     stats_part = text.split("## Statistics over tasks (rliable)", 1)[1].split("##", 1)[0]
     assert "**BC: bc-smart-exploratory against bc-scratch** (4 tasks × 3 seeds)" in stats_part
@@ -137,10 +149,10 @@ def test_the_report_gives_rliable_statistics_and_each_start_at_its_own_budget(tm
     # Scratch's best held-aside budget there is its last; the pretrained start's ties go first.
     assert "| 4000 | 500 | 4000 |" in curves
     assert "**BC, each start at its own budget**" in curves
-    assert "12 grid cells scored on the held-aside episodes, 9 of them by a checkpoint" in curves
+    assert "24 grid cells scored on the held-aside episodes, 18 of them by a checkpoint" in curves
     assert (out / "learning_curves.png").stat().st_size > 0
     # What the reviewer's comparison has of what it asks for: 4 tasks of 10, three seeds each.
-    assert "| bc-scratch, the paper's ten | 12 | 0 | 30 |" in text
+    assert "| bc-scratch, the paper's ten | 12 | 12 | 30 |" in text
     assert "| bc-smart-exploratory, the paper's ten | 12 | 12 | 30 |" in text
 
 

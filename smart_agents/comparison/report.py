@@ -30,6 +30,7 @@ from smart_agents.comparison.results import (
     read_results,
 )
 from smart_agents.comparison.spec import (
+    CURVE_BUDGETS,
     CURVE_METHODS,
     CURVE_STEPS,
     GRID_SEEDS,
@@ -712,13 +713,18 @@ def budget_candidates(
     return found
 
 
+# Every checkpoint a start is chosen among: its curve's budgets and its grid cell.
+BUDGET_CANDIDATES = (*(str(b) for b in CURVE_BUDGETS), GRID_CELL)
+
+
 def own_budget(candidates: dict[str, dict[int, dict[str, Any]]]) -> str | None:
-    """The candidate with the best mean held-aside score over the grid's seeds, among those
-    scored on all of them (None if none is): chosen on held-aside episodes only."""
+    """The candidate with the best mean held-aside score over the grid's seeds: chosen on
+    held-aside episodes only, and only once every candidate is scored on every seed (None
+    before, so that a budget chosen among some of them is never reported)."""
     complete = {
         c: by_seed for c, by_seed in candidates.items() if all(s in by_seed for s in GRID_SEEDS)
     }
-    if not complete:
+    if set(complete) < set(BUDGET_CANDIDATES):
         return None
     return max(
         complete,
@@ -809,9 +815,14 @@ def curve_section(
         same = sum(bool(p.get("reproduces_cell")) for p in held.values())
         lines.append(
             f"- The 1,000-step candidates: {len(held)} grid cells scored on the held-aside "
-            f"episodes, {same} of them by a checkpoint that reproduces the cell's own score; "
-            "the others were trained again from another build of the data or on another CPU, "
-            "and a candidate is always scored by its own checkpoint on both sets of episodes."
+            f"episodes, {same} of them by a checkpoint that reproduces the cell's own score"
+            + (
+                "; the others were trained again from another build of the data or on another "
+                "CPU, and a candidate is always scored by its own checkpoint on both sets of "
+                "episodes."
+                if same < len(held)
+                else "."
+            )
         )
     both = [t for t in tasks if (t, ours) in chosen and (t, base) in chosen]
     if both:
