@@ -724,7 +724,7 @@ def own_budget(candidates: dict[str, dict[int, dict[str, Any]]]) -> str | None:
     complete = {
         c: by_seed for c, by_seed in candidates.items() if all(s in by_seed for s in GRID_SEEDS)
     }
-    if set(complete) < set(BUDGET_CANDIDATES):
+    if not set(BUDGET_CANDIDATES) <= set(complete):
         return None
     return max(
         complete,
