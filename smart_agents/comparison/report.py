@@ -45,6 +45,7 @@ from smart_agents.comparison.spec import (
     grid,
 )
 from smart_agents.files import atomic_write_text
+from smart_agents.finetune import Recipe
 from smart_agents.resources import zoo_dir
 
 
@@ -695,7 +696,8 @@ def statistics_section(
 
 # -- learning curves and each start at its own budget ---------------------------------------
 
-GRID_CELL = "1000 (cell)"  # the budget candidate a grid cell is, beside a curve's budgets
+GRID_STEPS = Recipe().steps  # a grid cell's budget
+GRID_CELL = f"{GRID_STEPS} (cell)"  # the budget candidate a grid cell is, beside a curve's
 
 
 def budget_candidates(
@@ -799,7 +801,7 @@ def curve_section(
         if target and curve:
             reach = steps_to_reach(curve, float(np.mean(target)))
             row.append(f"{reach}" if reach else f"not within {max(curve)}")
-            slow.append(reach is None or reach > 2 * 1000)
+            slow.append(reach is None or reach > 2 * GRID_STEPS)
             seeds = [len(target), *(len(v) for v in base_means.values())]
             whole += min(seeds) >= len(GRID_SEEDS)
         else:
@@ -850,7 +852,7 @@ def plot_learning_curves(
     curves: list[dict[str, Any]], results: list[dict[str, Any]], path: Path
 ) -> Path:
     """One panel per task: each start's seed-mean score against steps, its seeds' range as a
-    band, and its 1,000-step grid cell as a point."""
+    band, and its grid cell as a point at :data:`GRID_STEPS`."""
     from matplotlib.figure import Figure
 
     tasks = _ordered({p["task"] for p in curves}, COMPARISON_TASKS)
@@ -860,6 +862,7 @@ def plot_learning_curves(
     axes = fig.subplots(rows_n, cols, squeeze=False).ravel()
     grid = _grid_cells(results)
     methods = _ordered({p["method"] for p in curves}, list(METHODS))
+    colors = {m: f"C{i}" for i, m in enumerate(methods)}  # one per start, in every panel
     for ax, task in zip(axes, tasks):
         for method in methods:
             means = _curve_means(curves, task, method)
@@ -867,7 +870,7 @@ def plot_learning_curves(
                 continue
             steps = sorted(means)
             mid = [np.mean(means[b]) for b in steps]
-            (line,) = ax.plot(steps, mid, marker="o", ms=3, label=method)
+            (line,) = ax.plot(steps, mid, marker="o", ms=3, color=colors[method], label=method)
             ax.fill_between(
                 steps,
                 [min(means[b]) for b in steps],
@@ -881,21 +884,30 @@ def plot_learning_curves(
                 if (task, method, s) in grid
             ]
             if cell:
-                ax.scatter([1000], [np.mean(cell)], marker="x", color=line.get_color(), zorder=3)
+                ax.scatter(
+                    [GRID_STEPS], [np.mean(cell)], marker="x", color=line.get_color(), zorder=3
+                )
         ax.set_title(task, fontsize=8)
         ax.set_xscale("log", base=2)
+        ax.set_xticks(CURVE_BUDGETS, [f"{b:,}" for b in CURVE_BUDGETS])
+        ax.minorticks_off()
         ax.grid(alpha=0.3)
         ax.tick_params(labelsize=7)
     for ax in axes[len(tasks) :]:
         ax.set_visible(False)
-    axes[0].legend(fontsize=6)
-    fig.supxlabel("BC steps (x: the 1,000-step grid cell)", fontsize=8)
+    # Above the panels, where it hides no point.
+    legend: dict[str, Any] = {}
+    for ax in axes[: len(tasks)]:
+        for handle, label in zip(*ax.get_legend_handles_labels()):
+            legend.setdefault(label, handle)
+    fig.legend(
+        legend.values(), legend.keys(), loc="outside upper center", ncols=len(legend), fontsize=7
+    )
+    fig.supxlabel(f"BC steps (x: the {GRID_STEPS:,}-step grid cell)", fontsize=8)
     fig.supylabel("normalised score", fontsize=8)
     fig.savefig(path, dpi=120)
     return path
 
-
-# -- the targets of the comparison a reviewer accepts ------------------------------------------
 
 # -- new unseen domains ---------------------------------------------------------------------
 
