@@ -156,6 +156,41 @@ def test_the_report_gives_rliable_statistics_and_each_start_at_its_own_budget(tm
     assert "| bc-smart-exploratory, the paper's ten | 12 | 12 | 30 |" in text
 
 
+def test_a_panel_marks_each_start_s_grid_cell_even_without_its_curve():
+    from smart_agents.comparison.report import GRID_STEPS, learning_curve_figure
+
+    def curve(task, method, score):
+        budgets = {str(b): {"eval": _score(task, score)} for b in (500, 1000, 2000, 4000)}
+        return {"task": task, "method": method, "seed": 0, "budgets": budgets}
+
+    def cell(task, method, score):
+        return {"task": task, "method": method, "seed": 0, "results": {method: _score(task, score)}}
+
+    # The pretrained start has a curve on walker-walk only; its finger-spin cell still shows.
+    curves = [
+        curve("walker-walk", "bc-scratch", 0.3),
+        curve("walker-walk", "bc-smart-exploratory", 0.5),
+        curve("finger-spin", "bc-scratch", 0.4),
+    ]
+    results = [
+        cell(task, method, score)
+        for task in ("walker-walk", "finger-spin")
+        for method, score in (("bc-scratch", 0.2), ("bc-smart-exploratory", 0.7))
+    ]
+    fig = learning_curve_figure(curves, results)
+    panels = {ax.get_title(): ax for ax in fig.axes if ax.get_visible()}
+    assert set(panels) == {"walker-walk", "finger-spin"}
+    finger = panels["finger-spin"]
+    assert len(finger.get_lines()) == 1  # Scratch's curve; no curve made up for the other
+    points = sorted(tuple(c.get_offsets()[0]) for c in finger.collections if c.get_offsets().size)
+    assert (GRID_STEPS, 0.7) in points and (GRID_STEPS, 0.2) in points
+    # Each start keeps its colour across panels.
+    walker_colors = {
+        line.get_label(): line.get_color() for line in panels["walker-walk"].get_lines()
+    }
+    assert finger.get_lines()[0].get_color() == walker_colors["bc-scratch"]
+
+
 def test_the_data_table_counts_the_pairs_whose_arms_ran_differently(tmp_path):
     from smart_agents.comparison.report import pair_agreement
     from smart_agents.comparison.results import read_results

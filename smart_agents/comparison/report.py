@@ -13,7 +13,7 @@ import json
 from collections import Counter
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -47,6 +47,9 @@ from smart_agents.comparison.spec import (
 from smart_agents.files import atomic_write_text
 from smart_agents.finetune import Recipe
 from smart_agents.resources import zoo_dir
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 
 def summarize(scores: dict[tuple[str, str], dict[int, float]]) -> list[dict[str, Any]]:
@@ -848,11 +851,10 @@ def curve_section(
     return lines[:-1] if lines[-1] == "" else lines
 
 
-def plot_learning_curves(
-    curves: list[dict[str, Any]], results: list[dict[str, Any]], path: Path
-) -> Path:
+def learning_curve_figure(curves: list[dict[str, Any]], results: list[dict[str, Any]]) -> Figure:
     """One panel per task: each start's seed-mean score against steps, its seeds' range as a
-    band, and its grid cell as a point at :data:`GRID_STEPS`."""
+    band, and its grid cell as a point at :data:`GRID_STEPS` (drawn even where that start has
+    no curve on the task yet, so the panel still compares the starts' cells)."""
     from matplotlib.figure import Figure
 
     tasks = _ordered({p["task"] for p in curves}, COMPARISON_TASKS)
@@ -866,18 +868,13 @@ def plot_learning_curves(
     for ax, task in zip(axes, tasks):
         for method in methods:
             means = _curve_means(curves, task, method)
-            if not means:
-                continue
-            steps = sorted(means)
-            mid = [np.mean(means[b]) for b in steps]
-            (line,) = ax.plot(steps, mid, marker="o", ms=3, color=colors[method], label=method)
-            ax.fill_between(
-                steps,
-                [min(means[b]) for b in steps],
-                [max(means[b]) for b in steps],
-                color=line.get_color(),
-                alpha=0.2,
-            )
+            if means:
+                steps = sorted(means)
+                mid = [np.mean(means[b]) for b in steps]
+                ax.plot(steps, mid, marker="o", ms=3, color=colors[method], label=method)
+                low = [min(means[b]) for b in steps]
+                high = [max(means[b]) for b in steps]
+                ax.fill_between(steps, low, high, color=colors[method], alpha=0.2)
             cell = [
                 grid[(task, method, s)]["normalized_score"]
                 for s in GRID_SEEDS
@@ -885,7 +882,7 @@ def plot_learning_curves(
             ]
             if cell:
                 ax.scatter(
-                    [GRID_STEPS], [np.mean(cell)], marker="x", color=line.get_color(), zorder=3
+                    [GRID_STEPS], [np.mean(cell)], marker="x", color=colors[method], zorder=3
                 )
         ax.set_title(task, fontsize=8)
         ax.set_xscale("log", base=2)
@@ -905,7 +902,14 @@ def plot_learning_curves(
     )
     fig.supxlabel(f"BC steps (x: the {GRID_STEPS:,}-step grid cell)", fontsize=8)
     fig.supylabel("normalised score", fontsize=8)
-    fig.savefig(path, dpi=120)
+    return fig
+
+
+def plot_learning_curves(
+    curves: list[dict[str, Any]], results: list[dict[str, Any]], path: Path
+) -> Path:
+    """:func:`learning_curve_figure`, saved to ``path``."""
+    learning_curve_figure(curves, results).savefig(path, dpi=120)
     return path
 
 
