@@ -177,7 +177,7 @@ def test_a_panel_marks_each_start_s_grid_cell_even_without_its_curve():
         for task in ("walker-walk", "finger-spin")
         for method, score in (("bc-scratch", 0.2), ("bc-smart-exploratory", 0.7))
     ]
-    fig = learning_curve_figure(curves, results)
+    fig = learning_curve_figure(curves, results, held={})
     panels = {ax.get_title(): ax for ax in fig.axes if ax.get_visible()}
     assert set(panels) == {"walker-walk", "finger-spin"}
     finger = panels["finger-spin"]
@@ -189,6 +189,15 @@ def test_a_panel_marks_each_start_s_grid_cell_even_without_its_curve():
         line.get_label(): line.get_color() for line in panels["walker-walk"].get_lines()
     }
     assert finger.get_lines()[0].get_color() == walker_colors["bc-scratch"]
+    # A cell trained again on the curves' data is marked by its own checkpoint's score.
+    held = {("finger-spin", "bc-smart-exploratory", 0): {"eval": _score("finger-spin", 0.6)}}
+    finger = next(
+        a
+        for a in learning_curve_figure(curves, results, held).axes
+        if a.get_title() == "finger-spin"
+    )
+    points = [tuple(c.get_offsets()[0]) for c in finger.collections if c.get_offsets().size]
+    assert (GRID_STEPS, 0.6) in points and (GRID_STEPS, 0.7) not in points
 
 
 def test_the_data_table_counts_the_pairs_whose_arms_ran_differently(tmp_path):
@@ -326,6 +335,41 @@ def test_rerun_differing_removes_both_arms_and_every_start_on_a_removed_scratch(
         assert (Run(task, method, 0).folder(out) / RESULTS).is_file() == kept
         assert Run(task, method, 0).folder(runs).is_dir() == kept
     assert remove_differing(out, runs) == []  # nothing differs any more
+
+
+def test_scratch_s_curve_is_measured_against_a_cell_trained_on_the_same_data(tmp_path):
+    from smart_agents.comparison.report import curve_section
+    from smart_agents.comparison.results import read_curves, read_held_aside, read_results
+
+    out = tmp_path / "results"
+    task = "walker-stand"
+    for seed in GRID_SEEDS:
+        budgets = {
+            str(b): {"eval": _score(task, score), "held_aside": _score(task, score)}
+            for b, score in ((500, 0.1), (1000, 0.2), (2000, 0.45), (4000, 0.5))
+        }
+        _cell(out, task, "bc-scratch", seed, 0.2, steps=4000, budgets=budgets)
+        # The cell learned from another build of the demonstrations than the curves (0.9);
+        # trained again on theirs, its checkpoint scores 0.4.
+        _cell(out, task, "bc-smart-exploratory", seed, 0.9)
+
+    def steps_needed():
+        lines = curve_section({}, read_results(out), read_curves(out), read_held_aside(out))
+        return next(x for x in lines if x.startswith(f"| {task} |")).split(" | ")[-1]
+
+    assert steps_needed() == "not within 4000 |"
+    for seed in GRID_SEEDS:
+        folder = Run(task, "bc-smart-exploratory", seed).folder(out)
+        held = {
+            "task": task,
+            "method": "bc-smart-exploratory",
+            "seed": seed,
+            "held_aside": _score(task, 0.4),
+            "eval": _score(task, 0.4),
+            "reproduces_cell": False,
+        }
+        (folder / HELD_ASIDE).write_text(json.dumps(held))
+    assert steps_needed() == "2000 |"
 
 
 def test_the_curve_targets_are_judged_only_on_every_seed_of_every_task(tmp_path):

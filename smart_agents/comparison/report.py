@@ -172,7 +172,7 @@ def report(out: Path, cards: Path | None = None, experts: Path | None = None) ->
     if curves:
         lines += ["", "## Learning curves and each start at its own budget", ""]
         lines += curve_section(facts, results, curves, held)
-        plot_learning_curves(curves, results, out / "learning_curves.png")
+        plot_learning_curves(curves, results, held, out / "learning_curves.png")
     experts = experts if experts is not None else zoo_dir() / "experts"
     lines += ["", "## New unseen domains", "", *new_domain_section(facts, new_rows, experts)]
     lines += [
@@ -753,6 +753,22 @@ def _curve_means(curves: list[dict[str, Any]], task: str, method: str) -> dict[i
     return by_budget
 
 
+def _cell_score(
+    grid: dict[tuple[str, str, int], dict[str, Any]],
+    held: dict[tuple[str, str, int], dict[str, Any]],
+    task: str,
+    method: str,
+    seed: int,
+) -> float | None:
+    """A start's 1,000-step score on the grid's episodes as its budget candidate's checkpoint
+    scored it: one trained on the curves' data where the cell was trained again, so that
+    Scratch's curve is measured against a run that learned from the same demonstrations."""
+    if (task, method, seed) in held:
+        return float(held[(task, method, seed)]["eval"]["normalized_score"])
+    cell = grid.get((task, method, seed))
+    return None if cell is None else float(cell["normalized_score"])
+
+
 def curve_section(
     facts: dict[str, dict[str, Any]],
     results: list[dict[str, Any]],
@@ -796,9 +812,8 @@ def curve_section(
             if pick is not None:
                 chosen[(task, method)] = pick
             row.append(pick or "-")
-        target = [
-            grid[(task, ours, s)]["normalized_score"] for s in GRID_SEEDS if (task, ours, s) in grid
-        ]
+        scores = (_cell_score(grid, held, task, ours, s) for s in GRID_SEEDS)
+        target = [score for score in scores if score is not None]
         base_means = _curve_means(curves, task, base)
         curve = {b: float(np.mean(v)) for b, v in base_means.items()}
         if target and curve:
@@ -814,7 +829,9 @@ def curve_section(
     lines += [
         "",
         f"- Scratch needs more than twice the pretrained start's steps to reach its "
-        f"1,000-step score on {sum(slow)} of {len(slow)} tasks ({whole} with every seed).",
+        f"1,000-step score on {sum(slow)} of {len(slow)} tasks ({whole} with every seed). "
+        "That score is the grid cell's as its candidate's checkpoint scored it: where the "
+        "cell was trained again, on the demonstrations the curves learned from.",
     ]
     if held:
         same = sum(bool(p.get("reproduces_cell")) for p in held.values())
@@ -851,10 +868,14 @@ def curve_section(
     return lines[:-1] if lines[-1] == "" else lines
 
 
-def learning_curve_figure(curves: list[dict[str, Any]], results: list[dict[str, Any]]) -> Figure:
+def learning_curve_figure(
+    curves: list[dict[str, Any]],
+    results: list[dict[str, Any]],
+    held: dict[tuple[str, str, int], dict[str, Any]],
+) -> Figure:
     """One panel per task: each start's seed-mean score against steps, its seeds' range as a
-    band, and its grid cell as a point at :data:`GRID_STEPS` (drawn even where that start has
-    no curve on the task yet, so the panel still compares the starts' cells)."""
+    band, and its grid cell as a point at :data:`GRID_STEPS` (as :func:`_cell_score` has it;
+    drawn even where that start has no curve on the task yet)."""
     from matplotlib.figure import Figure
 
     tasks = _ordered({p["task"] for p in curves}, COMPARISON_TASKS)
@@ -875,11 +896,8 @@ def learning_curve_figure(curves: list[dict[str, Any]], results: list[dict[str, 
                 low = [min(means[b]) for b in steps]
                 high = [max(means[b]) for b in steps]
                 ax.fill_between(steps, low, high, color=colors[method], alpha=0.2)
-            cell = [
-                grid[(task, method, s)]["normalized_score"]
-                for s in GRID_SEEDS
-                if (task, method, s) in grid
-            ]
+            scores = (_cell_score(grid, held, task, method, s) for s in GRID_SEEDS)
+            cell = [score for score in scores if score is not None]
             if cell:
                 ax.scatter(
                     [GRID_STEPS], [np.mean(cell)], marker="x", color=colors[method], zorder=3
@@ -906,10 +924,13 @@ def learning_curve_figure(curves: list[dict[str, Any]], results: list[dict[str, 
 
 
 def plot_learning_curves(
-    curves: list[dict[str, Any]], results: list[dict[str, Any]], path: Path
+    curves: list[dict[str, Any]],
+    results: list[dict[str, Any]],
+    held: dict[tuple[str, str, int], dict[str, Any]],
+    path: Path,
 ) -> Path:
     """:func:`learning_curve_figure`, saved to ``path``."""
-    learning_curve_figure(curves, results).savefig(path, dpi=120)
+    learning_curve_figure(curves, results, held).savefig(path, dpi=120)
     return path
 
 
