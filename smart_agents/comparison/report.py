@@ -753,20 +753,23 @@ def _curve_means(curves: list[dict[str, Any]], task: str, method: str) -> dict[i
     return by_budget
 
 
-def _cell_score(
+def _cell_scores(
     grid: dict[tuple[str, str, int], dict[str, Any]],
     held: dict[tuple[str, str, int], dict[str, Any]],
     task: str,
     method: str,
-    seed: int,
-) -> float | None:
-    """A start's 1,000-step score on the grid's episodes as its budget candidate's checkpoint
-    scored it: one trained on the curves' data where the cell was trained again, so that
-    Scratch's curve is measured against a run that learned from the same demonstrations."""
-    if (task, method, seed) in held:
-        return float(held[(task, method, seed)]["eval"]["normalized_score"])
-    cell = grid.get((task, method, seed))
-    return None if cell is None else float(cell["normalized_score"])
+) -> list[float]:
+    """A start's 1,000-step scores on the grid's episodes, one per seed it has, as its budget
+    candidate's checkpoint scored them: one trained on the curves' data where the cell was
+    trained again, so that Scratch's curve is measured against the same demonstrations."""
+    scores = []
+    for seed in GRID_SEEDS:
+        key = (task, method, seed)
+        if key in held:
+            scores.append(float(held[key]["eval"]["normalized_score"]))
+        elif key in grid:
+            scores.append(float(grid[key]["normalized_score"]))
+    return scores
 
 
 def curve_section(
@@ -812,8 +815,7 @@ def curve_section(
             if pick is not None:
                 chosen[(task, method)] = pick
             row.append(pick or "-")
-        scores = (_cell_score(grid, held, task, ours, s) for s in GRID_SEEDS)
-        target = [score for score in scores if score is not None]
+        target = _cell_scores(grid, held, task, ours)
         base_means = _curve_means(curves, task, base)
         curve = {b: float(np.mean(v)) for b, v in base_means.items()}
         if target and curve:
@@ -874,7 +876,7 @@ def learning_curve_figure(
     held: dict[tuple[str, str, int], dict[str, Any]],
 ) -> Figure:
     """One panel per task: each start's seed-mean score against steps, its seeds' range as a
-    band, and its grid cell as a point at :data:`GRID_STEPS` (as :func:`_cell_score` has it;
+    band, and its grid cell as a point at :data:`GRID_STEPS` (as :func:`_cell_scores` has it;
     drawn even where that start has no curve on the task yet)."""
     from matplotlib.figure import Figure
 
@@ -896,8 +898,7 @@ def learning_curve_figure(
                 low = [min(means[b]) for b in steps]
                 high = [max(means[b]) for b in steps]
                 ax.fill_between(steps, low, high, color=colors[method], alpha=0.2)
-            scores = (_cell_score(grid, held, task, method, s) for s in GRID_SEEDS)
-            cell = [score for score in scores if score is not None]
+            cell = _cell_scores(grid, held, task, method)
             if cell:
                 ax.scatter(
                     [GRID_STEPS], [np.mean(cell)], marker="x", color=colors[method], zorder=3
