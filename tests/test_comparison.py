@@ -270,6 +270,33 @@ def test_a_cell_trains_evaluates_its_last_checkpoint_and_is_skipped_when_done(tm
         run_grid(runs, dataclasses.replace(recipe, steps=3), cfg)
 
 
+def test_a_grid_trains_and_scores_its_cells_in_the_precision_it_names(tmp_path, monkeypatch):
+    """On a CPU with native bf16 the learners' default is bf16; a grid whose other cells were
+    made in fp32 names it, and both training and scoring follow."""
+    import smart_agents.baselines.cli as baselines_cli
+    import smart_agents.precision as precision
+
+    monkeypatch.setattr(precision, "cpu_supports_bf16", lambda: True)
+    load = baselines_cli.load_any_policy
+    scored_in: list[str] = []
+
+    def load_and_note(*args, **kwargs):
+        policy = load(*args, **kwargs)
+        scored_in.append(policy.precision)
+        return policy
+
+    monkeypatch.setattr(baselines_cli, "load_any_policy", load_and_note)
+    recipe, default = _cartpole_balance_grid(tmp_path)
+    named = dataclasses.replace(
+        default, out=tmp_path / "fp32", runs=tmp_path / "fp32-runs", precision="fp32"
+    )
+    runs = grid(["cartpole-balance"], ["bc-scratch"], [0])
+    for cfg in (default, named):
+        run_grid(runs, recipe, cfg)
+    trained = [read_results(cfg.out)[0]["precision"] for cfg in (default, named)]
+    assert trained == ["bfloat16", "fp32"] and scored_in == ["bf16", "fp32"]
+
+
 def test_a_cell_another_process_is_running_is_passed_over(tmp_path, capsys):
     recipe, cfg = _cartpole_balance_grid(tmp_path)
     runs = grid(["cartpole-balance"], ["bc-scratch"], [0])

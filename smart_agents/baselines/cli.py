@@ -230,22 +230,30 @@ def cmd_sb3(args) -> int:
     return 0
 
 
-def load_any_policy(folder: str, task: str | None = None, target_return: float | None = None):
-    """A DT, SB3 or Control Transformer folder as a policy :func:`evaluate` can drive."""
+def load_any_policy(
+    folder: str,
+    task: str | None = None,
+    target_return: float | None = None,
+    precision: str | None = None,
+):
+    """A DT, SB3 or Control Transformer folder as a policy :func:`evaluate` can drive, a
+    transformer's run in ``precision`` (None: its class's default; SB3 runs in fp32)."""
     from smart_agents.baselines.common import DT_FORMAT, SB3_FORMAT, checkpoint_format
+
+    kwargs = {} if precision is None else {"precision": precision}
 
     fmt = checkpoint_format(folder) if Path(folder).is_dir() else None
     if fmt == DT_FORMAT:
         from smart_agents.baselines import dt
 
-        return dt.DTPolicy.from_pretrained(folder, task=task, target_return=target_return)
+        return dt.DTPolicy.from_pretrained(folder, task=task, target_return=target_return, **kwargs)
     if fmt == SB3_FORMAT:
         from smart_agents.baselines import sb3
 
         return sb3.load_sb3_policy(folder)
     from smart_agents.policy import SMARTPolicy
 
-    return SMARTPolicy.from_pretrained(folder, task=task, target_return=target_return)
+    return SMARTPolicy.from_pretrained(folder, task=task, target_return=target_return, **kwargs)
 
 
 def _evaluate_and_report(

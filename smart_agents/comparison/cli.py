@@ -31,6 +31,7 @@ from smart_agents.comparison.starts import (
     start_name,
 )
 from smart_agents.finetune import add_recipe_flags, recipe_from_args
+from smart_agents.precision import PRECISIONS
 
 
 def add_paper_table(subparsers) -> None:
@@ -104,6 +105,13 @@ def add_paper_table(subparsers) -> None:
     )
     p.add_argument("--no-publish", action="store_true", help="leave the zoo as it is")
     p.add_argument(
+        "--precision",
+        choices=PRECISIONS,
+        default=None,
+        help="how cells train and are scored (default: each learner's, bf16 where the CPU has "
+        "it); on another CPU, the precision the grid's other cells were made in, so pairs match",
+    )
+    p.add_argument(
         "--pretrain-steps",
         type=int,
         default=None,
@@ -141,6 +149,7 @@ def cmd_paper_table(args) -> int:
             args.pretrain_steps,
             args.pretrain_preset,
             zoo=zoo,
+            precision=args.precision,
         )
         methods = args.methods or (
             list(CURVE_METHODS[:2]) if args.curves or args.held_aside else list(METHODS)
@@ -237,7 +246,7 @@ def _work_left(runs: Sequence[Run], grid_cfg: GridConfig, jobs: int) -> str:
     left = [run for run in runs if not (run.folder(grid_cfg.out) / RESULTS).is_file()]
     if not left:
         return f"{len(runs)} of {len(runs)} cells have results: nothing left to run"
-    precision = resolve_precision("auto", torch.device("cpu"))
+    precision = resolve_precision(grid_cfg.precision or "auto", torch.device("cpu"))
     hours, unknown = hours_left(left, cell_minutes(read_results(grid_cfg.out)), precision, jobs)
     starts = {start_name(METHODS[r.method], r.task) for r in left if grid_start(r)}
     pretrained = [n for n in starts if not is_kept(n, grid_cfg)]

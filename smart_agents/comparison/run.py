@@ -112,7 +112,7 @@ def learn(run: Run, recipe: Recipe, grid_cfg: GridConfig, method: Method | None 
         train_sb3("sac", run.task, steps, seed=run.seed, out_dir=work, resume=True)
         return work / POLICY_DIR
     start = start_checkpoint(method, run.task, grid_cfg)
-    train = recipe.train_config(out_dir=str(work), seed=run.seed)
+    train = recipe.train_config(out_dir=str(work), seed=run.seed, **grid_cfg.precision_fields())
     if method.learner == "dt":
         from smart_agents.baselines.dt import finetune_dt
 
@@ -159,7 +159,7 @@ def run_one(
     if train_s is None:  # a learner that does not record it: this call's time
         train_s = time.perf_counter() - t0
     precision = training_record(last).get("precision")
-    policy = load_any_policy(str(last), task=run.task)
+    policy = load_any_policy(str(last), task=run.task, **grid_cfg.precision_fields())
     evaluation = evaluate(policy, run.task, n_episodes=recipe.episodes, seed=EVAL_SEED)
     folder = run.folder(grid_cfg.out)
     write_results_json(
@@ -191,16 +191,19 @@ def curve_recipe(recipe: Recipe, steps: int) -> Recipe:
     return dataclasses.replace(recipe, steps=steps, overrides=overrides)
 
 
-def score_checkpoint(checkpoint: Path, task: str, episodes: int) -> dict[str, Any]:
-    """A checkpoint's score on the grid's final episodes and on the held-aside ones, kept in
-    ``<checkpoint>.scores.json`` so that a killed run does not evaluate it again."""
+def score_checkpoint(
+    checkpoint: Path, task: str, episodes: int, precision: str | None = None
+) -> dict[str, Any]:
+    """A checkpoint's score on the grid's final episodes and on the held-aside ones (run in
+    ``precision``, None: the policy's default), kept in ``<checkpoint>.scores.json`` so that a
+    killed run does not evaluate it again."""
     from smart_agents.baselines.cli import load_any_policy
     from smart_agents.evaluate import evaluate
 
     kept = checkpoint.with_name(checkpoint.name + ".scores.json")
     if kept.is_file():
         return json.loads(kept.read_text())
-    policy = load_any_policy(str(checkpoint), task=task)
+    policy = load_any_policy(str(checkpoint), task=task, precision=precision)
     held_aside = evaluate(policy, task, n_episodes=HELD_ASIDE_EPISODES, seed=HELD_ASIDE_SEED)
     scores = {
         "eval": evaluate(policy, task, n_episodes=episodes, seed=EVAL_SEED).to_dict(),
@@ -223,7 +226,9 @@ def run_curve(run: Run, recipe: Recipe, grid_cfg: GridConfig, method: Method) ->
     last = learn(run, long, grid_cfg, method)
     snapshots = last.parent / SNAPSHOTS
     budgets = {
-        str(b): score_checkpoint(snapshots / f"step-{b}", run.task, recipe.episodes)
+        str(b): score_checkpoint(
+            snapshots / f"step-{b}", run.task, recipe.episodes, grid_cfg.precision
+        )
         for b in long.overrides["snapshot_steps"]
     }
     dataset = layout.downstream(grid_cfg.data, method.family, run.task)
@@ -260,7 +265,7 @@ def score_held_aside(run: Run, recipe: Recipe, grid_cfg: GridConfig) -> dict[str
         return json.loads(path.read_text())
     cell = read_cell(folder / RESULTS)
     last = learn(run, recipe, grid_cfg, method)
-    scores = score_checkpoint(last, run.task, recipe.episodes)
+    scores = score_checkpoint(last, run.task, recipe.episodes, grid_cfg.precision)
     dataset = layout.downstream(grid_cfg.data, method.family, run.task)
     precision = training_record(last).get("precision")
     cell_mean = cell["results"][run.method]["mean"]

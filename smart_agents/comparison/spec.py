@@ -138,6 +138,13 @@ class GridConfig:
     pretrain_preset: str | None = None
     pretrain_overrides: dict[str, Any] = field(default_factory=dict)  # more TrainConfig fields
     zoo: Path | None = None  # publish each task's zoo policy (ZOO_POLICY) here; None: do not
+    # How cells train and are scored (PRECISIONS); None: each learner's default. A grid's cells
+    # added on another CPU name the precision its others were made in, so that pairs match.
+    precision: str | None = None
+
+    def precision_fields(self) -> dict[str, str]:
+        """``precision=`` for a TrainConfig or a policy, or nothing for their default."""
+        return {} if self.precision is None else {"precision": self.precision}
 
 
 def grid(

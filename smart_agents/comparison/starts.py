@@ -169,7 +169,7 @@ def _pretrain_start(
         steps=steps,
         preset=grid_cfg.pretrain_preset or RECIPE_PRESET,
         weights=weights,
-        **grid_cfg.pretrain_overrides,
+        **{**grid_cfg.precision_fields(), **grid_cfg.pretrain_overrides},
     )
     last = pretrain(cfg, resume=True, command=f"smart-agents paper-table (the {name} start)")
     tmp = kept.with_name(kept.name + ".tmp")
