@@ -71,7 +71,8 @@ def test_each_frame_is_encoded_once_and_a_window_slides_past_context_len():
 
 
 def test_context_features_are_the_transformer_hidden_state_at_the_current_frame(tiny):
-    env = SMARTFeatures(_tiny_env(), tiny, features="context")
+    # fp32 wherever bf16 is native too: the reference below runs the encoder's own modules.
+    env = SMARTFeatures(_tiny_env(), tiny, features="context", precision="fp32")
     model = env.encoder.model
     L = model.config.context_len
     obs, _ = env.reset(seed=1)
