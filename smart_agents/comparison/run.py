@@ -159,7 +159,7 @@ def run_one(
     if train_s is None:  # a learner that does not record it: this call's time
         train_s = time.perf_counter() - t0
     precision = training_record(last).get("precision")
-    policy = load_any_policy(str(last), task=run.task, **grid_cfg.precision_fields())
+    policy = load_any_policy(str(last), task=run.task, precision=grid_cfg.precision)
     evaluation = evaluate(policy, run.task, n_episodes=recipe.episodes, seed=EVAL_SEED)
     folder = run.folder(grid_cfg.out)
     write_results_json(

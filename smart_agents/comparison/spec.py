@@ -143,7 +143,7 @@ class GridConfig:
     precision: str | None = None
 
     def precision_fields(self) -> dict[str, str]:
-        """``precision=`` for a TrainConfig or a policy, or nothing for their default."""
+        """``precision=`` for a TrainConfig, or nothing for its default."""
         return {} if self.precision is None else {"precision": self.precision}
 
 
