@@ -372,6 +372,26 @@ def test_scratch_s_curve_is_measured_against_a_cell_trained_on_the_same_data(tmp
     assert steps_needed() == "2000 |"
 
 
+def test_scratch_s_curve_is_measured_against_the_target_on_the_seeds_it_has(tmp_path):
+    from smart_agents.comparison.report import curve_section
+    from smart_agents.comparison.results import read_curves, read_held_aside, read_results
+
+    out = tmp_path / "results"
+    task = "walker-stand"
+    budgets = {
+        str(b): {"eval": _score(task, score), "held_aside": _score(task, score)}
+        for b, score in ((500, 0.1), (1000, 0.2), (2000, 0.45), (4000, 0.5))
+    }
+    _cell(out, task, "bc-scratch", 0, 0.2, steps=4000, budgets=budgets)  # seed 0's curve only
+    # The pretrained cells: 0.6 on seed 0, whose curve Scratch has; low on the seeds it lacks,
+    # which would pull a three-seed target (0.3) under the curve's 2,000-step score.
+    for seed, score in zip(GRID_SEEDS, (0.6, 0.15, 0.15)):
+        _cell(out, task, "bc-smart-exploratory", seed, score)
+    lines = curve_section({}, read_results(out), read_curves(out), read_held_aside(out))
+    row = next(x for x in lines if x.startswith(f"| {task} |"))
+    assert row.endswith("| not within 4000 |")
+
+
 def test_the_curve_targets_are_judged_only_on_every_seed_of_every_task(tmp_path):
     from smart_agents.catalog import NEW_DOMAIN_TASKS, PAPER_TASKS
     from smart_agents.comparison.report import SLOW, curve_section, review_targets

@@ -762,13 +762,23 @@ def _cell_scores(
     """A start's 1,000-step scores on the grid's episodes, one per seed it has, as its budget
     candidate's checkpoint scored them: one trained on the curves' data where the cell was
     trained again, so that Scratch's curve is measured against the same demonstrations."""
-    scores = []
+    return list(_cell_scores_by_seed(grid, held, task, method).values())
+
+
+def _cell_scores_by_seed(
+    grid: dict[tuple[str, str, int], dict[str, Any]],
+    held: dict[tuple[str, str, int], dict[str, Any]],
+    task: str,
+    method: str,
+) -> dict[int, float]:
+    """:func:`_cell_scores` keyed by seed."""
+    scores = {}
     for seed in GRID_SEEDS:
         key = (task, method, seed)
         if key in held:
-            scores.append(float(held[key]["eval"]["normalized_score"]))
+            scores[seed] = float(held[key]["eval"]["normalized_score"])
         elif key in grid:
-            scores.append(float(grid[key]["normalized_score"]))
+            scores[seed] = float(grid[key]["normalized_score"])
     return scores
 
 
@@ -815,15 +825,22 @@ def curve_section(
             if pick is not None:
                 chosen[(task, method)] = pick
             row.append(pick or "-")
-        target = _cell_scores(grid, held, task, ours)
-        base_means = _curve_means(curves, task, base)
-        curve = {b: float(np.mean(v)) for b, v in base_means.items()}
-        if target and curve:
-            reach = steps_to_reach(curve, float(np.mean(target)))
+        # Scratch's curve against the target on the same seeds, so that a seed one side
+        # lacks cannot move the count while the curves are still coming in.
+        target = _cell_scores_by_seed(grid, held, task, ours)
+        runs = {
+            int(p["seed"]): p["budgets"] for p in curves if (p["task"], p["method"]) == (task, base)
+        }
+        seeds = sorted(set(target) & set(runs))
+        if seeds:
+            curve = {
+                int(b): float(np.mean([runs[s][b]["eval"]["normalized_score"] for s in seeds]))
+                for b in runs[seeds[0]]
+            }
+            reach = steps_to_reach(curve, float(np.mean([target[s] for s in seeds])))
             row.append(f"{reach}" if reach else f"not within {max(curve)}")
             slow.append(reach is None or reach > 2 * GRID_STEPS)
-            seeds = [len(target), *(len(v) for v in base_means.values())]
-            whole += min(seeds) >= len(GRID_SEEDS)
+            whole += len(seeds) >= len(GRID_SEEDS)
         else:
             row.append("-")
         lines.append("| " + " | ".join(row) + " |")
