@@ -744,10 +744,15 @@ def steps_to_reach(curve: dict[int, float], target: float) -> int | None:
     return next((b for b, score in sorted(curve.items()) if score >= target), None)
 
 
-def _curve_means(curves: list[dict[str, Any]], task: str, method: str) -> dict[int, list[float]]:
+def _curve_means(
+    curves: list[dict[str, Any]], task: str, method: str, seeds: set[int] | None = None
+) -> dict[int, list[float]]:
+    """``{steps: [score per seed]}`` of a start's curves on a task (only ``seeds``, if given)."""
     by_budget: dict[int, list[float]] = {}
     for p in curves:
-        if (p["task"], p["method"]) == (task, method):
+        if (p["task"], p["method"]) == (task, method) and (
+            seeds is None or int(p["seed"]) in seeds
+        ):
             for b, scores in p["budgets"].items():
                 by_budget.setdefault(int(b), []).append(scores["eval"]["normalized_score"])
     return by_budget
@@ -758,20 +763,11 @@ def _cell_scores(
     held: dict[tuple[str, str, int], dict[str, Any]],
     task: str,
     method: str,
-) -> list[float]:
-    """A start's 1,000-step scores on the grid's episodes, one per seed it has, as its budget
-    candidate's checkpoint scored them: one trained on the curves' data where the cell was
-    trained again, so that Scratch's curve is measured against the same demonstrations."""
-    return list(_cell_scores_by_seed(grid, held, task, method).values())
-
-
-def _cell_scores_by_seed(
-    grid: dict[tuple[str, str, int], dict[str, Any]],
-    held: dict[tuple[str, str, int], dict[str, Any]],
-    task: str,
-    method: str,
 ) -> dict[int, float]:
-    """:func:`_cell_scores` keyed by seed."""
+    """A start's 1,000-step scores on the grid's episodes, ``{seed: score}`` for the seeds it
+    has, as its budget candidate's checkpoint scored them: one trained on the curves' data
+    where the cell was trained again, so that Scratch's curve is measured against the same
+    demonstrations."""
     scores = {}
     for seed in GRID_SEEDS:
         key = (task, method, seed)
@@ -827,16 +823,13 @@ def curve_section(
             row.append(pick or "-")
         # Scratch's curve against the target on the same seeds, so that a seed one side
         # lacks cannot move the count while the curves are still coming in.
-        target = _cell_scores_by_seed(grid, held, task, ours)
-        runs = {
-            int(p["seed"]): p["budgets"] for p in curves if (p["task"], p["method"]) == (task, base)
+        target = _cell_scores(grid, held, task, ours)
+        seeds = set(target) & {
+            int(p["seed"]) for p in curves if (p["task"], p["method"]) == (task, base)
         }
-        seeds = sorted(set(target) & set(runs))
         if seeds:
-            curve = {
-                int(b): float(np.mean([runs[s][b]["eval"]["normalized_score"] for s in seeds]))
-                for b in runs[seeds[0]]
-            }
+            means = _curve_means(curves, task, base, seeds)
+            curve = {b: float(np.mean(v)) for b, v in means.items()}
             reach = steps_to_reach(curve, float(np.mean([target[s] for s in seeds])))
             row.append(f"{reach}" if reach else f"not within {max(curve)}")
             slow.append(reach is None or reach > 2 * GRID_STEPS)
@@ -918,7 +911,11 @@ def learning_curve_figure(
             cell = _cell_scores(grid, held, task, method)
             if cell:
                 ax.scatter(
-                    [GRID_STEPS], [np.mean(cell)], marker="x", color=colors[method], zorder=3
+                    [GRID_STEPS],
+                    [np.mean(list(cell.values()))],
+                    marker="x",
+                    color=colors[method],
+                    zorder=3,
                 )
         ax.set_title(task, fontsize=8)
         ax.set_xscale("log", base=2)
