@@ -744,15 +744,18 @@ def steps_to_reach(curve: dict[int, float], target: float) -> int | None:
     return next((b for b, score in sorted(curve.items()) if score >= target), None)
 
 
+def _runs(curves: list[dict[str, Any]], task: str, method: str) -> list[dict[str, Any]]:
+    """A start's curve runs on a task, one per seed it has."""
+    return [p for p in curves if (p["task"], p["method"]) == (task, method)]
+
+
 def _curve_means(
     curves: list[dict[str, Any]], task: str, method: str, seeds: set[int] | None = None
 ) -> dict[int, list[float]]:
     """``{steps: [score per seed]}`` of a start's curves on a task (only ``seeds``, if given)."""
     by_budget: dict[int, list[float]] = {}
-    for p in curves:
-        if (p["task"], p["method"]) == (task, method) and (
-            seeds is None or int(p["seed"]) in seeds
-        ):
+    for p in _runs(curves, task, method):
+        if seeds is None or int(p["seed"]) in seeds:
             for b, scores in p["budgets"].items():
                 by_budget.setdefault(int(b), []).append(scores["eval"]["normalized_score"])
     return by_budget
@@ -824,9 +827,7 @@ def curve_section(
         # Scratch's curve against the target on the same seeds, so that a seed one side
         # lacks cannot move the count while the curves are still coming in.
         target = _cell_scores(grid, held, task, ours)
-        seeds = set(target) & {
-            int(p["seed"]) for p in curves if (p["task"], p["method"]) == (task, base)
-        }
+        seeds = set(target) & {int(p["seed"]) for p in _runs(curves, task, base)}
         if seeds:
             means = _curve_means(curves, task, base, seeds)
             curve = {b: float(np.mean(v)) for b, v in means.items()}
