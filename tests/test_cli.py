@@ -125,6 +125,8 @@ def test_a_value_is_refused_where_it_enters(capsys):
     fails(capsys, ["zoo", "info", "no-such-name"], "no zoo checkpoint named 'no-such-name'")
     # --jobs 0 would find no worker to run a cell: refused before the grid is read
     fails(capsys, ["paper-table", "--jobs", "0"], "argument --jobs: must be an integer >= 1")
+    # a seed outside the grid would train a cell the report never shows
+    fails(capsys, ["paper-table", "--seeds", "7"], "argument --seeds: invalid choice: 7")
     fails(capsys, ["online", "--choose-features", "--task", "nope"], "--task: unknown task")
     fails(capsys, [*finetune, "--steps", "1000", "--epochs", "3"], "--steps 1000", "--epochs 3")
 

@@ -60,8 +60,15 @@ def add_paper_table(subparsers) -> None:
         help=f"of {', '.join(METHODS)} (default: all; with --curves or --held-aside: "
         f"{', '.join(CURVE_METHODS[:2])})",
     )
+    # the report reads the grid's seeds only: another would train a cell no table shows
     p.add_argument(
-        "--seeds", nargs="+", type=int, default=list(GRID_SEEDS), help="default: %(default)s"
+        "--seeds",
+        nargs="+",
+        type=int,
+        choices=list(GRID_SEEDS),
+        default=list(GRID_SEEDS),
+        metavar="SEED",
+        help=f"of {', '.join(map(str, GRID_SEEDS))} (default: all)",
     )
     p.add_argument(
         "--jobs",
