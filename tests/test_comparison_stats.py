@@ -426,3 +426,43 @@ def test_the_curve_targets_are_judged_only_on_every_seed_of_every_task(tmp_path)
             scratch_curve(task, seed)
     slow, line = target_line()
     assert slow["whole"] == 13 and "(**met**)" in line
+
+
+def test_each_curve_run_and_held_aside_cell_has_its_own_row_by_seed(tmp_path):
+    from smart_agents.comparison.report import seed_runs_section
+    from smart_agents.comparison.results import read_curves, read_held_aside, read_results
+
+    out = tmp_path / "results"
+    task = "walker-stand"
+
+    def curve(method, seed, top):
+        budgets = {
+            str(b): {"eval": _score(task, top * k), "held_aside": _score(task, top * k)}
+            for b, k in ((500, 0.25), (1000, 0.5), (2000, 0.75), (4000, 1.0))
+        }
+        _cell(out, task, method, seed, 0.3, steps=4000, budgets=budgets)
+
+    for seed, top in ((1, 0.8), (0, 0.6)):  # written out of order; rows come by seed
+        curve("bc-scratch", seed, top)
+        _cell(out, task, "bc-scratch", seed, 0.3)
+    curve("bc-smart-exploratory", 1, 0.8)
+    # The pretrained cell (0.9), trained again: its candidate scores 0.4.
+    folder = _cell(out, task, "bc-smart-exploratory", 1, 0.9)
+    expert = get_task(task).expert_score
+    held = {
+        "task": task,
+        "method": "bc-smart-exploratory",
+        "seed": 1,
+        "held_aside": _score(task, 0.4),
+        "eval": _score(task, 0.4),
+        "cell_mean": 0.9 * expert,
+    }
+    (folder / HELD_ASIDE).write_text(json.dumps(held))
+    lines = seed_runs_section(read_results(out), read_curves(out), read_held_aside(out))
+    rows = [x for x in lines if x.startswith(f"| {task} |")]
+    curve_1 = "0.200 / 0.400 / 0.600 / 0.800"
+    assert rows == [
+        f"| {task} | 0 | 0.150 / 0.300 / 0.450 / 0.600 | - | 0.300, - |",
+        f"| {task} | 1 | {curve_1} | {curve_1} | 0.300, 0.400 |",
+        f"| {task} | 1 | {0.4 * expert:.1f} against {0.9 * expert:.1f} |",
+    ]

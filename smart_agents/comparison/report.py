@@ -196,6 +196,8 @@ def report(out: Path, cards: Path | None = None, experts: Path | None = None) ->
         "",
         *pair_agreement(results),
     ]
+    if curves or held:
+        lines += ["", "## Runs by seed", "", *seed_runs_section(results, curves, held)]
     path = out / "paper_table.md"
     atomic_write_text(path, "\n".join(lines) + "\n")
     plot_grid(rows + new_rows, scores, out / "paper_table.png")
@@ -879,6 +881,70 @@ def curve_section(
             ),
         ]
     return lines[:-1] if lines[-1] == "" else lines
+
+
+def _against(held_cell: dict[str, Any]) -> str:
+    """A held-aside cell's candidate's mean return beside the cell's own, where recorded."""
+    mine, cell = held_cell["eval"]["mean"], held_cell.get("cell_mean")
+    return f"{mine:.1f}" + ("" if cell is None else f" against {cell:.1f}")
+
+
+def seed_runs_section(
+    results: list[dict[str, Any]],
+    curves: list[dict[str, Any]],
+    held: dict[tuple[str, str, int], dict[str, Any]],
+) -> list[str]:
+    """Every curve run and every held-aside cell, one row per task and seed: what the seed
+    means above rest on, while the seeds are still coming in."""
+    grid_cells = _grid_cells(results)
+    lines: list[str] = []
+    if curves:
+        methods = _ordered({p["method"] for p in curves}, list(METHODS))
+        runs = {(p["task"], p["method"], int(p["seed"])): p for p in curves}
+        budgets = " / ".join(f"{b:,}" for b in CURVE_BUDGETS)
+        lines += [
+            f"Each curve run's normalised score on the grid's 50 episodes at {budgets} steps, "
+            f"and its start's {GRID_STEPS:,}-step cell as its budget candidate's checkpoint "
+            "scored it (the same start order).",
+            "",
+            f"| task | seed | {' | '.join(methods)} | cells |",
+            "|---|---:|" + "---|" * (len(methods) + 1),
+        ]
+        for seed in GRID_SEEDS:
+            for task in _ordered({t for t, _, s in runs if s == seed}, COMPARISON_TASKS):
+                row = [task, str(seed)]
+                for method in methods:
+                    p = runs.get((task, method, seed))
+                    row.append(
+                        " / ".join(
+                            f"{p['budgets'][str(b)]['eval']['normalized_score']:.3f}"
+                            for b in CURVE_BUDGETS
+                        )
+                        if p
+                        else "-"
+                    )
+                cells = [_cell_scores(grid_cells, held, task, m).get(seed) for m in methods]
+                row.append(", ".join("-" if c is None else f"{c:.3f}" for c in cells))
+                lines.append("| " + " | ".join(row) + " |")
+    if held:
+        methods = _ordered({m for _, m, _ in held}, list(METHODS))
+        lines += [
+            *([""] if lines else []),
+            "Each grid cell scored on the held-aside episodes: its candidate's mean return on "
+            "the grid's 50 episodes against the cell's own (the two differ where the cell was "
+            "trained again from another build of the data or on another CPU).",
+            "",
+            f"| task | seed | {' | '.join(methods)} |",
+            "|---|---:|" + "---|" * len(methods),
+        ]
+        for seed in GRID_SEEDS:
+            for task in _ordered({t for t, _, s in held if s == seed}, COMPARISON_TASKS):
+                row = [task, str(seed)]
+                for method in methods:
+                    p = held.get((task, method, seed))
+                    row.append(_against(p) if p else "-")
+                lines.append("| " + " | ".join(row) + " |")
+    return lines
 
 
 def learning_curve_figure(
