@@ -466,3 +466,56 @@ def test_each_curve_run_and_held_aside_cell_has_its_own_row_by_seed(tmp_path):
         f"| {task} | 1 | {curve_1} | {curve_1} | 0.300, 0.400 |",
         f"| {task} | 1 | {0.4 * expert:.1f} against {0.9 * expert:.1f} |",
     ]
+
+
+def test_own_budgets_on_the_seeds_in_so_far_are_provisional_and_kept_out_of_the_target(tmp_path):
+    from smart_agents.comparison.report import (
+        OWN_BUDGET_LABEL,
+        PROVISIONAL_OWN_BUDGET,
+        curve_section,
+        review_targets,
+    )
+    from smart_agents.comparison.results import read_curves, read_held_aside, read_results
+
+    out = tmp_path / "results"
+    tasks = TASKS[:2]
+
+    def seed_in(task, seed):
+        for method, gain in (("bc-scratch", 0.0), ("bc-smart-exploratory", 0.3)):
+            # Best on held-aside episodes at 500 steps, on the final ones at 4,000.
+            budgets = {
+                str(b): {
+                    "eval": _score(task, 0.2 + gain + (0.1 if b == 4000 else 0.0)),
+                    "held_aside": _score(task, 0.2 + gain + (0.1 if b == 500 else 0.0)),
+                }
+                for b in (500, 1000, 2000, 4000)
+            }
+            _cell(out, task, method, seed, 0.2 + gain, steps=4000, budgets=budgets)
+            held = {"held_aside": _score(task, 0.2 + gain), "eval": _score(task, 0.2 + gain)}
+            folder = _cell(out, task, method, seed, 0.2 + gain)
+            payload = {"task": task, "method": method, "seed": seed, **held}
+            (folder / HELD_ASIDE).write_text(json.dumps(payload))
+
+    def section():
+        facts: dict = {}
+        curves = read_curves(out)
+        lines = curve_section(facts, read_results(out), curves, read_held_aside(out))
+        target = next(x for x in review_targets(facts, [], curves) if "own budget" in x)
+        return facts, lines, target
+
+    for task in tasks:
+        for seed in GRID_SEEDS[:2]:
+            seed_in(task, seed)
+    facts, lines, target = section()
+    assert OWN_BUDGET_LABEL not in facts and facts[PROVISIONAL_OWN_BUDGET]["seeds"] == 2
+    label = f"**{OWN_BUDGET_LABEL}, seeds 0, 1 only (provisional)** (2 tasks × 2 seeds)"
+    assert label in lines
+    assert "| 500[2] | 500[2] |" in next(x for x in lines if x.startswith(f"| {tasks[0]} |"))
+    assert "on 2 seeds of 2 tasks so far 1.000" in target and "(**not measured yet**)" in target
+    for task in tasks:
+        seed_in(task, GRID_SEEDS[2])
+    facts, lines, _ = section()
+    # Every seed in: the comparison is the full one, and nothing is marked provisional.
+    assert facts[OWN_BUDGET_LABEL]["seeds"] == 3 and PROVISIONAL_OWN_BUDGET not in facts
+    assert not any("provisional" in x for x in lines)
+    assert "| 500 | 500 |" in next(x for x in lines if x.startswith(f"| {tasks[0]} |"))

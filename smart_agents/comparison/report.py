@@ -588,8 +588,8 @@ def _grid_cells(results: list[dict[str, Any]]) -> dict[tuple[str, str, int], dic
     return {(p["task"], p["method"], int(p["seed"])): p["results"][p["method"]] for p in results}
 
 
-def _experts(tasks: Sequence[str]) -> list[float]:
-    return [get_task(t).expert_score for t in tasks for _ in GRID_SEEDS]
+def _experts(tasks: Sequence[str], seeds: int = len(GRID_SEEDS)) -> list[float]:
+    return [get_task(t).expert_score for t in tasks for _ in range(seeds)]
 
 
 def comparison_lines(
@@ -601,9 +601,11 @@ def comparison_lines(
     returns: tuple[list[list[float]], list[list[float]]],
     names: tuple[str, str],
 ) -> list[str]:
-    """The statistics table of one start against Scratch on ``tasks``, and its verdicts; its
-    estimates go into ``facts[label]`` for the targets."""
-    experts = _experts(tasks)
+    """The statistics table of one start against Scratch on ``tasks`` (score matrices of
+    ``(seeds, tasks)``), and its verdicts; its estimates go into ``facts[label]`` for the
+    targets."""
+    seeds = ours.shape[0]
+    experts = _experts(tasks, seeds)
     poi = stats.probability_of_improvement(ours, base)
     iqm_diff = stats.iqm_difference(ours, base)
     mean_diff = stats.mean_difference(ours, base)
@@ -612,7 +614,7 @@ def comparison_lines(
     iqm_t = stats.iqm_difference(ours, base, over_tasks=True)
     mean_t = stats.mean_difference(ours, base, over_tasks=True)
     lines = [
-        f"**{label}** ({len(tasks)} tasks × {len(GRID_SEEDS)} seeds)",
+        f"**{label}** ({len(tasks)} tasks × {seeds} seeds)",
         "",
         "| start | IQM | mean | failed episodes |",
         "|---|---|---|---:|",
@@ -622,7 +624,12 @@ def comparison_lines(
             f"| {name} | {stats.iqm_estimate(matrix)} | {stats.mean_estimate(matrix)} | "
             f"{_share(stats.failure_share(rets, experts))} |"
         )
-    facts[label] = {"poi": (poi, poi_t), "iqm": (iqm_diff, iqm_t), "tasks": len(tasks)}
+    facts[label] = {
+        "poi": (poi, poi_t),
+        "iqm": (iqm_diff, iqm_t),
+        "tasks": len(tasks),
+        "seeds": seeds,
+    }
     lines += [
         "",
         f"- {names[0]} over {names[1]}: probability of improvement {poi}, tasks resampled "
@@ -724,21 +731,64 @@ def budget_candidates(
 BUDGET_CANDIDATES = (*(str(b) for b in CURVE_BUDGETS), GRID_CELL)
 
 
-def own_budget(candidates: dict[str, dict[int, dict[str, Any]]]) -> str | None:
-    """The candidate with the best mean held-aside score over the grid's seeds: chosen on
-    held-aside episodes only, and only once every candidate is scored on every seed (None
-    before, so that a budget chosen among some of them is never reported)."""
-    complete = {
-        c: by_seed for c, by_seed in candidates.items() if all(s in by_seed for s in GRID_SEEDS)
-    }
+def own_budget(
+    candidates: dict[str, dict[int, dict[str, Any]]], seeds: Sequence[int] = GRID_SEEDS
+) -> str | None:
+    """The candidate with the best mean held-aside score over ``seeds``: chosen on held-aside
+    episodes only, and only once every candidate is scored on every one of them (None before,
+    so that a budget chosen among some of them is never reported)."""
+    complete = {c: by_seed for c, by_seed in candidates.items() if all(s in by_seed for s in seeds)}
     if not set(BUDGET_CANDIDATES) <= set(complete):
         return None
     return max(
         complete,
-        key=lambda c: np.mean(
-            [complete[c][s]["held_aside"]["normalized_score"] for s in GRID_SEEDS]
-        ),
+        key=lambda c: np.mean([complete[c][s]["held_aside"]["normalized_score"] for s in seeds]),
     )
+
+
+def own_budget_lines(
+    facts: dict[str, dict[str, Any]],
+    label: str,
+    candidates: dict[tuple[str, str], dict[str, dict[int, dict[str, Any]]]],
+    tasks: Sequence[str],
+    seeds: Sequence[int],
+    names: tuple[str, str],
+) -> list[str]:
+    """:func:`comparison_lines` of both starts at their own budgets over ``seeds``, on the
+    tasks where both have one (none: no lines)."""
+    picks = {(t, m): own_budget(candidates.get((t, m), {}), seeds) for t in tasks for m in names}
+    both = [t for t in tasks if all(picks[(t, m)] is not None for m in names)]
+    if not both:
+        return []
+
+    def at_budget(method):
+        chosen = [candidates[(t, method)][picks[(t, method)]] for t in both]
+        matrix = np.array([[p[s]["eval"]["normalized_score"] for p in chosen] for s in seeds])
+        return matrix, [p[s]["eval"].get("returns") for p in chosen for s in seeds]
+
+    (a, ra), (b, rb) = at_budget(names[0]), at_budget(names[1])
+    return ["", *comparison_lines(facts, label, both, a, b, (ra, rb), names)]
+
+
+def provisional_seeds(
+    candidates: dict[tuple[str, str], dict[str, dict[int, dict[str, Any]]]],
+    tasks: Sequence[str],
+    names: tuple[str, str],
+) -> tuple[int, ...]:
+    """The longest leading run of the grid's seeds, short of all of them, on which more tasks
+    have both starts' budgets than on every seed (empty: none)."""
+
+    def count(seeds):
+        return sum(
+            all(own_budget(candidates.get((t, m), {}), seeds) is not None for m in names)
+            for t in tasks
+        )
+
+    full = count(GRID_SEEDS)
+    for k in range(len(GRID_SEEDS) - 1, 0, -1):
+        if count(GRID_SEEDS[:k]) > full:
+            return tuple(GRID_SEEDS[:k])
+    return ()
 
 
 def steps_to_reach(curve: dict[int, float], target: float) -> int | None:
@@ -808,7 +858,10 @@ def curve_section(
         f"steps {base} needs to reach {ours}'s 1,000-step score |",
         "|---|---|---|---|---|---|",
     ]
-    chosen: dict[tuple[str, str], str] = {}
+    names = (ours, base)
+    # While the last seeds' curves are still coming in: the budgets and comparison on the
+    # seeds that are, marked as such and kept out of the targets, which count every seed.
+    early_seeds = provisional_seeds(candidates, tasks, names)
     slow, whole = [], 0  # whole: tasks whose Scratch curve and target have every seed
     for task in tasks:
         row = [task]
@@ -823,9 +876,10 @@ def curve_section(
             )
         for method in (base, ours):
             pick = own_budget(candidates.get((task, method), {}))
-            if pick is not None:
-                chosen[(task, method)] = pick
-            row.append(pick or "-")
+            early = (
+                own_budget(candidates.get((task, method), {}), early_seeds) if early_seeds else None
+            )
+            row.append(pick or (f"{early}[{len(early_seeds)}]" if early else "-"))
         # Scratch's curve against the target on the same seeds, so that a seed one side
         # lacks cannot move the count while the curves are still coming in.
         target = _cell_scores(grid, held, task, ours)
@@ -861,25 +915,13 @@ def curve_section(
                 else "."
             )
         )
-    both = [t for t in tasks if (t, ours) in chosen and (t, base) in chosen]
-    if both:
-
-        def at_budget(method):
-            picks = [candidates[(t, method)][chosen[(t, method)]] for t in both]
-            matrix = np.array(
-                [[p[s]["eval"]["normalized_score"] for p in picks] for s in GRID_SEEDS]
-            )
-            rets = [p[s]["eval"].get("returns") for p in picks for s in GRID_SEEDS]
-            return matrix, rets
-
-        a, ra = at_budget(ours)
-        b, rb = at_budget(base)
-        lines += [
-            "",
-            *comparison_lines(
-                facts, "BC, each start at its own budget", both, a, b, (ra, rb), (ours, base)
-            ),
-        ]
+    lines += own_budget_lines(facts, OWN_BUDGET_LABEL, candidates, tasks, GRID_SEEDS, names)
+    if early_seeds:
+        listed = ", ".join(map(str, early_seeds))
+        plural = "s" * (len(early_seeds) > 1)
+        label = f"{OWN_BUDGET_LABEL}, seed{plural} {listed} only (provisional)"
+        lines += own_budget_lines(facts, label, candidates, tasks, early_seeds, names)
+        facts[PROVISIONAL_OWN_BUDGET] = facts.pop(label)
     return lines[:-1] if lines[-1] == "" else lines
 
 
@@ -1100,6 +1142,7 @@ def new_domain_section(
 
 BC_LABEL = "BC: bc-smart-exploratory against bc-scratch"
 OWN_BUDGET_LABEL = "BC, each start at its own budget"
+PROVISIONAL_OWN_BUDGET = "provisional own budget"  # facts: the same on the seeds in so far
 SLOW = "slow"  # facts: on how many tasks Scratch needs more than twice the steps
 SLOW_TASKS_NEEDED = 7  # of the 13 tasks (the paper's ten and three new unseen domains)
 ALL_TASKS = 13
@@ -1119,13 +1162,22 @@ def review_targets(
     lines = []
     own = facts.get(OWN_BUDGET_LABEL)
     if own is None or own["tasks"] < ALL_TASKS:  # over all 13 tasks, or not yet
+        early = facts.get(PROVISIONAL_OWN_BUDGET)
+        so_far = ""
+        if early is not None:
+            poi, poi_t = early["poi"]
+            so_far = (
+                f"; on {early['seeds']} seed{'s' * (early['seeds'] > 1)} of {early['tasks']} "
+                f"tasks so far {poi}, tasks resampled [{poi_t.low:.3f}, {poi_t.high:.3f}]"
+            )
         lines.append(
             _verdict_line(
                 "at each start's own budget, smart-exploratory's probability of improvement over "
                 "Scratch above 0.5 with its 95% interval's lower bound above 0.5",
                 None,
                 f"{len(curves)} learning-curve runs are in, "
-                f"{0 if own is None else own['tasks']} of {ALL_TASKS} tasks with both budgets",
+                f"{0 if own is None else own['tasks']} of {ALL_TASKS} tasks with both budgets"
+                + so_far,
             )
         )
     else:
